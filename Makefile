@@ -1,0 +1,49 @@
+# mltfarm developer commands. `make demo` and `make test` work on a fresh machine.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PYTHON ?= python3
+STAMP := $(VENV)/.installed
+
+.PHONY: venv demo test test-slow test-stress test-ci-extra lint format typecheck bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev,reference]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+## Render the main job (door, with MLT) on the embedded local farm into out/.
+demo: $(STAMP)
+	$(VENV)/bin/mltfarm render door --integrator mmlt --mpp 64 -o out/door.exr
+
+## The default test suite (about 10 minutes or less).
+test: $(STAMP)
+	$(VENV)/bin/pytest -q
+
+## Statistical suites that take longer.
+test-slow: $(STAMP)
+	$(VENV)/bin/pytest -q -m slow
+
+## Numerical stress suite.
+test-stress: $(STAMP)
+	$(VENV)/bin/pytest -q -m stress
+
+## The bounded subset of slow/stress suites that CI runs.
+test-ci-extra: $(STAMP)
+	$(VENV)/bin/pytest -q -m "(slow or stress) and ci"
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: $(STAMP)
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+typecheck: $(STAMP)
+	$(VENV)/bin/mypy services worker api mltfarm
+
+clean:
+	rm -rf out .pytest_cache

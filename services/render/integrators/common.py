@@ -1,0 +1,40 @@
+"""Shared per-scene context and frame helpers for the integrators."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..accel import Accel
+from ..camera import Camera
+from ..frame import coordinate_system
+from ..lights import LightSampler
+from ..scene.compiled import CompiledScene
+
+RADIANCE = 0  # transport mode of camera subpaths
+IMPORTANCE = 1  # transport mode of light subpaths
+
+
+@dataclass
+class SceneContext:
+    """Everything an integrator needs about a scene, built once per process."""
+
+    scene: CompiledScene
+    accel: Accel
+    camera: Camera
+    lights: LightSampler
+
+
+def to_local(n: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """World vectors w (k, 3) into the frame around unit normals n (k, 3)."""
+    s, t = coordinate_system(n)
+    return np.column_stack(
+        [np.einsum("ij,ij->i", w, s), np.einsum("ij,ij->i", w, t), np.einsum("ij,ij->i", w, n)]
+    )
+
+
+def to_world(n: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Local vectors w (k, 3) in the frame around n (k, 3) back to world space."""
+    s, t = coordinate_system(n)
+    return s * w[:, 0:1] + t * w[:, 1:2] + n * w[:, 2:3]
