@@ -111,7 +111,9 @@ class UnitResult(_Blob):
 @dataclass
 class BootstrapPart(_Blob):
     start: int
-    weights: np.ndarray  # (stop-start,) or (depths, stop-start) float64
+    weights: np.ndarray  # (stop-start,) float64 chain-start resampling weights I(x)
+    estimates: np.ndarray  # (stop-start,) float64 per-sample estimates of b (paths > 1 edge)
+    direct: float = 0.0  # b's share from directly visible emitters (the part at 0 only)
 
 
 @dataclass

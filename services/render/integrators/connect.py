@@ -66,10 +66,18 @@ def _origin_pdf(ctx: SceneContext, light) -> np.ndarray:
     return np.where(is_area, ctx.lights.pmf[light] / area, 0.0)
 
 
-def _gather(path: Subpaths, lane: np.ndarray, i: np.ndarray) -> dict[str, np.ndarray]:
+_FIELDS = ("kind", "p", "ng", "ns", "wo", "beta", "mid", "light", "delta")
+
+
+def _gather(path: Subpaths, i: np.ndarray) -> dict[str, np.ndarray]:
+    """Copies of vertex i[lane] of every lane (clamped at 0), one array per field."""
     i = np.maximum(i, 0)
-    return {k: getattr(path, k)[lane, i] for k in ("kind", "p", "ng", "ns", "wo", "beta",
-                                                   "mid", "light", "delta")}  # fmt: skip
+    n, K = path.kind.shape
+    if n and np.all(i == i[0]):  # one strategy for all lanes: plain slices
+        return {k: getattr(path, k)[:, int(i[0])].copy() for k in _FIELDS}
+    flat = np.arange(n) * K + i
+    return {k: getattr(path, k).reshape(n * K, -1)[flat].reshape((n, *getattr(path, k).shape[2:]))
+            for k in _FIELDS}  # fmt: skip
 
 
 def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, s: np.ndarray, t: np.ndarray,
@@ -79,12 +87,11 @@ def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, s: np.ndarray, t: np
     Lanes whose subpaths are too short, or whose strategy cannot contribute, get 0.
     """
     n = s.shape[0]
-    lane = np.arange(n)
     out_L = np.zeros((n, 3))
     pixel = np.full(n, -1, np.int64)
     ok = (t <= cam.count) & (s <= lp.count) & (t >= 1) & ~((s == 1) & (t == 1))
-    pt, ptm = _gather(cam, lane, t - 1), _gather(cam, lane, t - 2)
-    qs, qsm = _gather(lp, lane, s - 1), _gather(lp, lane, s - 2)
+    pt, ptm = _gather(cam, t - 1), _gather(cam, t - 2)
+    qs, qsm = _gather(lp, s - 1), _gather(lp, s - 2)
     mt = ctx.scene.materials
     surf_pt = (pt["kind"] == SURFACE) & ~mt.is_delta[pt["mid"]]
     surf_qs = (qs["kind"] == SURFACE) & ~mt.is_delta[qs["mid"]]

@@ -138,17 +138,18 @@ def random_walk(ctx: SceneContext, path: Subpaths, o, d, beta, pdf_dir, start: i
         o, d = offset_ray_origin(p[sel], ng[sel], wi), wi
 
 
-def camera_subpaths(ctx: SceneContext, pixel: np.ndarray, U: np.ndarray, limit: np.ndarray
+def camera_subpaths(ctx: SceneContext, raster: np.ndarray, U: np.ndarray, limit: np.ndarray
                     ) -> Subpaths:  # fmt: skip
     """Camera subpaths with up to ``limit`` (n,) vertices (the camera included).
 
-    pixel: (n,) int64; U: (n, camera_dims) uniforms, U[:, :2] jitter in the pixel.
+    raster: (n, 2) continuous film positions in pixels; U: (n, camera_dims) uniforms
+    whose first two columns made ``raster`` (the bounces use U[:, 2:]).
     """
-    n = pixel.shape[0]
+    n = raster.shape[0]
     K = int(limit.max()) if n else 1
     path = Subpaths.empty(n, K)
     cam = ctx.camera
-    o, d = cam.generate_rays(pixel, U[:, :2])
+    o, d = cam.rays_from_raster(raster[:, 0], raster[:, 1])
     path.kind[:, 0] = CAMERA
     path.p[:, 0] = o
     path.ns[:, 0] = cam.forward

@@ -1,0 +1,243 @@
+"""What the Metropolis integrators share: bootstrap, chain starts, the chain loop.
+
+* **Bootstrap.** Sample i's primary sample vector comes from its own stream
+  (job seed, i); its weight is the luminance of its contribution. b is the mean
+  weight (summed over path lengths for mmlt, as in pbrt-v4). Ranges of samples
+  are processed in fixed, globally aligned blocks, so any split of the bootstrap
+  into block-aligned ranges gives bitwise the same weights, hence the same b.
+* **Chain starts** are drawn from an alias table over the weights; a chain's
+  start state is rebuilt from (job seed, bootstrap index) alone.
+* **Chains** run in lockstep (one lane each); the proposal and the current state
+  are both splatted, weighted a / I(y) and (1 - a) / I(x) (expected values).
+  The image is sum(films) * b * pixels / mutations.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ..film import Film
+from ..sampling import AliasTable
+from . import mmlt, pssmlt
+from .bdpt import splat
+from .common import SceneContext
+from .pss import DOMAIN_BOOTSTRAP, DOMAIN_CHAIN, propose, stream_keys, uniforms, wrap01
+from .subpath import camera_dims, light_dims
+
+BOOTSTRAP_BLOCK = 4096
+DOMAIN_RESAMPLE = 3
+DOMAIN_DIRECT = 4
+CHAINS_PER_UNIT = 512
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+Contribution = Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray, int]]
+
+
+def _integrator(name: str) -> tuple[Contribution, Callable[[int], int]]:
+    if name == "mmlt":
+        return mmlt.contribution, mmlt.dims
+    if name == "pssmlt":
+        return pssmlt.contribution, pssmlt.dims
+    raise ValueError(f"integrator '{name}' has no primary-sample-space chain")
+
+
+def _depth_of(s: Any, index: np.ndarray, max_depth: int) -> np.ndarray | None:
+    """mmlt: bootstrap sample i explores paths of 1 + i % max_depth edges."""
+    return 1 + index % max_depth if s.integrator == "mmlt" else None
+
+
+def plan(scene: Any, s: Any) -> Any:
+    from ..kernel import Plan
+
+    w, h, _ = s.resolved(scene)
+    n_boot = max(int(s.bootstrap), 1)
+    per = BOOTSTRAP_BLOCK * max(1, math.ceil(n_boot / BOOTSTRAP_BLOCK / 8))
+    ranges = [(a, min(a + per, n_boot)) for a in range(0, n_boot, per)]
+    n_units = math.ceil(s.chains / CHAINS_PER_UNIT)
+    per_chain = mutations_per_chain(s, w * h)
+    cost = [min(CHAINS_PER_UNIT, s.chains - u * CHAINS_PER_UNIT) * per_chain for u in range(n_units)]
+    return Plan(ranges, n_units, [float(c) for c in cost])
+
+
+def mutations_per_chain(s: Any, n_pixels: int) -> int:
+    return max(1, math.ceil(s.mpp * n_pixels / s.chains))
+
+
+# Kronecker (R_d) sequence generators: 1/phi_d^k with phi_3 the root of x^4 = x + 1.
+_PHI3 = 1.2207440846057596
+_R3 = np.array([1 / _PHI3, 1 / _PHI3**2, 1 / _PHI3**3])
+
+
+def primary_samples(seed: int, index: np.ndarray, D: int, strata: int = 1,
+                    stratified: tuple[int, ...] = (0, 1)) -> np.ndarray:  # fmt: skip
+    """(n, D) primary sample vectors of bootstrap samples ``index``.
+
+    The columns in ``stratified`` (film position, and mmlt's strategy choice) follow
+    a randomly shifted R_3 low-discrepancy sequence over ``index // strata`` (strata
+    = the number of path lengths that interleave), the rest are independent
+    uniforms. Each value is still a function of (seed, index) alone, and the random
+    shift keeps every coordinate uniform, so b stays unbiased; it loses most of its
+    variance (directly visible lights cover few pixels).
+    """
+    X = uniforms(stream_keys(seed, DOMAIN_BOOTSTRAP, index), 0, D)
+    shift = uniforms(stream_keys(seed, DOMAIN_RESAMPLE, np.array([1])), 0, 3)[0]
+    k = (np.asarray(index) // strata).astype(np.float64)
+    for j, col in enumerate(stratified):
+        X[:, col] = wrap01(shift[j] + k * _R3[j])
+    return X
+
+
+def _stratified_columns(s: Any, M: int) -> tuple[int, ...]:
+    if s.integrator == "mmlt":
+        return (0, 1, camera_dims(M) + light_dims(M))
+    return (0, 1)
+
+
+def bootstrap_samples(s: Any, index: np.ndarray, D: int, M: int) -> np.ndarray:
+    strata = M if s.integrator == "mmlt" else 1
+    return primary_samples(s.seed, index, D, strata, _stratified_columns(s, M))
+
+
+def run_bootstrap(ctx: SceneContext, s: Any, start: int, stop: int) -> Any:
+    from ..kernel import BootstrapPart
+
+    if start % BOOTSTRAP_BLOCK:
+        raise ValueError(f"bootstrap ranges must start at multiples of {BOOTSTRAP_BLOCK}")
+    contrib, dims = _integrator(s.integrator)
+    _, _, M = s.resolved(ctx.scene)
+    D = dims(M)
+    weights = np.zeros(stop - start)
+    estimates = np.zeros(stop - start)
+    for b0 in range(start, stop, BOOTSTRAP_BLOCK):
+        b1 = min(b0 + BOOTSTRAP_BLOCK, stop)
+        index = np.arange(b0, b1, dtype=np.int64)
+        X = bootstrap_samples(s, index, D, M)
+        if s.integrator == "mmlt":
+            depth = _depth_of(s, index, M)
+            I, I_all = mmlt.bootstrap_contribution(ctx, X, depth, M)
+            I_all = np.where(depth == 1, 0.0, I_all)
+        else:
+            _, C, I, _ = contrib(ctx, X, None, M)
+            direct = C[:, 0] @ LUMINANCE if ctx.lights.has_area else 0.0
+            I_all = I - direct  # strategy (0, 2) comes first; b adds it from the grid
+        weights[b0 - start : b1 - start] = _finite_positive(I)
+        estimates[b0 - start : b1 - start] = _finite_positive(I_all)
+    direct = direct_emission(ctx, s.seed) if start == 0 else 0.0
+    return BootstrapPart(start=start, weights=weights, estimates=estimates, direct=direct)
+
+
+DIRECT_RAYS = 1 << 20
+
+
+def direct_emission(ctx: SceneContext, seed: int) -> float:
+    """Mean luminance of emitters seen directly by the camera (paths of one edge).
+
+    Estimated with about DIRECT_RAYS stratified, jittered camera rays instead of from
+    the bootstrap samples: a light covering a few pixels is hit by very few of
+    those, which made b the noisiest number of the whole render.
+    """
+    cam = ctx.camera
+    if not (ctx.lights.has_area or ctx.lights.env_ids.size):
+        return 0.0
+    total = 0.0
+    n_pix = cam.n_pixels
+    side = int(np.clip(np.sqrt(DIRECT_RAYS / n_pix), 2, 8))
+    for j in range(side * side):
+        cell = np.array([j % side, j // side], dtype=np.float64)
+        for p0 in range(0, n_pix, 1 << 18):
+            pixel = np.arange(p0, min(p0 + (1 << 18), n_pix))
+            jitter = uniforms(stream_keys(seed, DOMAIN_DIRECT, pixel), j, 2)
+            o, d = cam.generate_rays(pixel, (cell + jitter) / side)
+            hit = ctx.accel.intersect(o, d)
+            L = np.zeros((pixel.size, 3))
+            em = hit.valid & (hit.light >= 0)
+            L[em] = ctx.lights.le_area(hit.light[em].astype(np.int64), hit.ng[em], -d[em])
+            L[~hit.valid] = ctx.lights.le_env(d[~hit.valid])[0]
+            total += float(_finite_positive(L @ LUMINANCE).sum())
+    return total / (n_pix * side * side)
+
+
+def _finite_positive(x: np.ndarray) -> np.ndarray:
+    return np.where(np.isfinite(x) & (x > 0), x, 0.0)
+
+
+def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
+    from ..kernel import Normalization, NoLightError
+
+    parts = sorted(parts, key=lambda p: p.start)
+    w = np.concatenate([np.asarray(p.weights, dtype=np.float64) for p in parts])
+    est = np.concatenate([np.asarray(p.estimates, dtype=np.float64) for p in parts])
+    _, _, M = s.resolved(scene)
+    if not np.any(w > 0):
+        raise NoLightError(
+            f"the bootstrap found no light-carrying path in {w.size} samples: the scene "
+            "has no light that reaches the camera (check lights, emitter orientation, "
+            "max_depth)"
+        )
+    index = np.arange(w.size)
+    if s.integrator == "mmlt":
+        depth = 1 + index % M
+        b = float(sum(est[depth == d].mean() for d in range(2, M + 1) if np.any(depth == d)))
+    else:
+        b = float(est.mean())
+    b += float(sum(p.direct for p in parts))
+    table = AliasTable(w)
+    u = uniforms(stream_keys(s.seed, DOMAIN_RESAMPLE, np.arange(1)), 0, s.chains)[0]
+    start = table.sample(u).astype(np.int64)
+    depth0 = _depth_of(s, start, M)
+    chain_depth = depth0 if depth0 is not None else np.zeros(s.chains, np.int64)
+    return Normalization(b=b, chain_start=start, chain_depth=chain_depth.astype(np.int64))
+
+
+def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any) -> tuple[np.ndarray, dict[str, float]]:
+    """Run chains [unit * CHAINS_PER_UNIT, ...) for all their mutations."""
+    contrib, dims = _integrator(s.integrator)
+    w, h, M = s.resolved(ctx.scene)
+    chains = np.arange(unit * CHAINS_PER_UNIT, min((unit + 1) * CHAINS_PER_UNIT, s.chains))
+    film = Film(w, h)
+    stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains],
+                       np.asarray(norm.chain_depth)[chains], mutations_per_chain(s, w * h),
+                       film, contrib, dims(M), M)  # fmt: skip
+    stats["nonfinite"] += film.nonfinite
+    return film.data, stats
+
+
+def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
+               depth: np.ndarray, n_mutations: int, film: Film, contrib: Contribution,
+               D: int, M: int) -> dict[str, float]:  # fmt: skip
+    """Advance chains (n,) in lockstep for n_mutations each, splatting into film."""
+    opts = s.options or {}
+    depth_arg = depth if s.integrator == "mmlt" else None
+    keys = stream_keys(s.seed, DOMAIN_CHAIN, chains)
+    # ---- chain state (one row per chain) -----------------------------------------
+    X = bootstrap_samples(s, start, D, M)  # (n, D) current primary samples
+    pix_x, C_x, I_x, verts = contrib(ctx, X, depth_arg, M)  # its splats and target
+    I_x = np.where(np.isfinite(I_x), I_x, 0.0)
+    # -------------------------------------------------------------------------------
+    counts = {"mutations": 0.0, "accepted": 0.0, "large_steps": 0.0, "large_accepted": 0.0,
+              "nonfinite": 0.0, "vertices": float(verts), "zero_start": float(np.sum(I_x <= 0))}  # fmt: skip
+    for step in range(n_mutations):
+        Y, large, u_acc = propose(X, keys, step, s.p_large, sigma=opts.get("sigma"))
+        pix_y, C_y, I_y, verts = contrib(ctx, Y, depth_arg, M)
+        bad = ~np.isfinite(I_y)
+        counts["nonfinite"] += float(np.count_nonzero(bad))
+        I_y = np.where(bad, 0.0, I_y)
+        C_y = np.where(bad[:, None, None], 0.0, C_y)
+        a = np.where(I_x > 0, np.minimum(1.0, I_y / np.where(I_x > 0, I_x, 1.0)), 1.0)
+        a = np.where(I_y > 0, a, 0.0)
+        splat(film, pix_y, C_y, np.where(I_y > 0, a / np.where(I_y > 0, I_y, 1.0), 0.0))
+        splat(film, pix_x, C_x, np.where(I_x > 0, (1 - a) / np.where(I_x > 0, I_x, 1.0), 0.0))
+        acc = u_acc < a
+        X = np.where(acc[:, None], Y, X)
+        pix_x = np.where(acc[:, None], pix_y, pix_x)
+        C_x = np.where(acc[:, None, None], C_y, C_x)
+        I_x = np.where(acc, I_y, I_x)
+        counts["mutations"] += chains.size
+        counts["accepted"] += float(np.count_nonzero(acc))
+        counts["large_steps"] += float(np.count_nonzero(large))
+        counts["large_accepted"] += float(np.count_nonzero(acc & large))
+        counts["vertices"] += verts
+    return counts

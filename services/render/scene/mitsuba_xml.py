@@ -1,0 +1,287 @@
+"""Import a Mitsuba 3 XML scene (a documented subset) into a :class:`SceneDescription`.
+
+Supported: a ``perspective`` sensor with ``hdrfilm`` (box filter) and any sampler,
+path-style integrators (``max_depth``), shapes ``obj ply rectangle cube disk sphere``
+with a nested or referenced BSDF and a nested ``area`` emitter, the BSDFs of
+:mod:`.mitsuba_bsdf`, emitters ``point spot constant``, and ``<default>``/``$name``
+parameters. Anything else raises :class:`~.compile.SceneError` naming the file, line,
+element and what is supported, so nothing is silently rendered wrong. Parameters
+that cannot change the converged image (clip planes, filters, sampler settings) are
+ignored, with a warning where a Mitsuba render could look different.
+
+Module layout: :mod:`.mitsuba_parse` (tree, values, transforms), :mod:`.mitsuba_bsdf`,
+:mod:`.mitsuba_sensor`, and this module (scene, shapes, emitters).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .mitsuba_bsdf import Bsdfs
+from .mitsuba_parse import Context, Node, Props, build, check_attributes, parse_file, substitute
+from .mitsuba_sensor import matrix4, parse_integrator, parse_sensor
+from .model import (
+    MAX_DEPTH,
+    Camera,
+    ConstantLight,
+    Diffuse,
+    Film,
+    Light,
+    PointLight,
+    SceneDescription,
+    Shape,
+    SpotLight,
+)
+
+SHAPE_TYPES = ("obj", "ply", "rectangle", "cube", "disk", "sphere")
+EMITTER_TYPES = ("point", "spot", "constant")
+SCENE_ELEMENTS = ("default", "bsdf", "shape", "emitter", "sensor", "integrator")
+DEFAULT_MATERIAL = "default_diffuse"  # Mitsuba gives shapes without a BSDF diffuse 0.5
+
+# Mitsuba accepts face_normals only on mesh shapes (the disk and sphere are analytic).
+_SHAPE_PARAMS = {
+    "obj": ("to_world", "flip_normals", "face_normals", "filename", "flip_tex_coords"),
+    "ply": ("to_world", "flip_normals", "face_normals", "filename"),
+    "rectangle": ("to_world", "flip_normals", "face_normals"),
+    "cube": ("to_world", "flip_normals", "face_normals"),
+    "disk": ("to_world", "flip_normals"),
+    "sphere": ("to_world", "flip_normals", "center", "radius"),
+}
+_EMITTER_PARAMS = {
+    "point": ("position", "to_world", "intensity", "sampling_weight"),
+    "spot": ("to_world", "intensity", "cutoff_angle", "beam_width", "sampling_weight"),
+    "constant": ("radiance", "sampling_weight"),
+}
+_ONE = (1.0, 1.0, 1.0)
+
+
+@dataclass
+class MitsubaImport:
+    """An imported scene plus what did not map exactly."""
+
+    description: SceneDescription
+    warnings: list[str] = field(default_factory=list)
+    sample_count: int | None = None  # the sampler's sample_count: an spp hint
+    shape_lines: list[int] = field(default_factory=list)  # XML line of each shape
+
+
+def load_mitsuba_xml(
+    path: Path, params: dict[str, str] | None = None
+) -> tuple[SceneDescription, list[str]]:
+    """Import ``path``; ``params`` override its ``<default>`` values.
+
+    Returns the description (mesh filenames stay relative to the XML's folder) and
+    the warnings. Raises SceneError for anything outside the supported subset.
+    """
+    imp = import_mitsuba_xml(path, params)
+    return imp.description, imp.warnings
+
+
+def import_mitsuba_xml(path: Path, params: dict[str, str] | None = None) -> MitsubaImport:
+    """Like :func:`load_mitsuba_xml`, also returning the spp hint and shape lines."""
+    return _Importer(Path(path), params).run()
+
+
+class _Importer:
+    def __init__(self, path: Path, params: dict[str, str] | None) -> None:
+        self.path = path
+        self.params = params
+        self.ctx = Context(path)
+        self.bsdfs = Bsdfs(self.ctx)
+        self.shapes: list[Shape] = []
+        self.shape_lines: list[int] = []
+        self.lights: list[Light] = []
+
+    def run(self) -> MitsubaImport:
+        ctx = self.ctx
+        root = parse_file(self.path, ctx)
+        self._check_root(root)
+        substitute(root, ctx, self.params)
+        for child in root.children:
+            if child.tag == "bsdf":
+                self.bsdfs.register(child)
+        self.bsdfs.build_all()  # document order; references may point forward
+        camera: Camera | None = None
+        film = Film(width=768, height=576)
+        sample_count = None
+        max_depth: int | None = None
+        for child in root.children:
+            if child.tag in ("default", "bsdf"):
+                continue
+            if child.tag == "shape":
+                self._shape(child)
+            elif child.tag == "emitter":
+                self.lights.append(self._emitter(child))
+            elif child.tag == "sensor" and camera is None:
+                sensor = parse_sensor(ctx, child)
+                camera, film, sample_count = sensor.camera, sensor.film, sensor.sample_count
+            elif child.tag == "sensor":
+                ctx.warn(child, "is ignored: only the first sensor is rendered")
+            elif child.tag == "integrator" and max_depth is None:
+                max_depth = parse_integrator(ctx, child)
+            elif child.tag == "integrator":
+                raise ctx.error(child, "is a second integrator (only one is supported)")
+            else:
+                raise ctx.error(
+                    child,
+                    "is not supported in <scene> (supported elements:"
+                    f" {', '.join(SCENE_ELEMENTS)})",
+                )
+        if camera is None:
+            raise ctx.error(
+                root,
+                'has no <sensor type="perspective">; mltfarm needs an explicit camera'
+                " (Mitsuba would place a default one)",
+            )
+        if max_depth is None:
+            ctx.warn(
+                root,
+                "has no <integrator>: Mitsuba's default path integrator has max_depth=-1"
+                f" (infinite), clamped to {MAX_DEPTH}",
+            )
+            max_depth = MAX_DEPTH
+        desc = build(
+            ctx, root, SceneDescription, name=self.path.stem, camera=camera, film=film,
+            max_depth=max_depth, materials=self.bsdfs.materials, shapes=self.shapes,
+            lights=self.lights,
+        )  # fmt: skip
+        return MitsubaImport(desc, ctx.warnings, sample_count, self.shape_lines)
+
+    def _check_root(self, root: Node) -> None:
+        if root.tag != "scene":
+            raise self.ctx.error(root, "is not supported as the root element (expected <scene>)")
+        check_attributes(self.ctx, root, required=("version",))
+        version = root.attrib["version"]
+        try:
+            major = int(version.split(".")[0])
+        except ValueError:
+            raise self.ctx.error(root, f'has an invalid version="{version}"') from None
+        if major < 2:
+            raise self.ctx.error(
+                root,
+                f"uses Mitsuba {version} syntax, which is not supported (upgrade the scene"
+                ' to version="3.0.0")',
+            )
+
+    # -- shapes ------------------------------------------------------------------------
+
+    def _shape(self, node: Node) -> None:
+        ctx = self.ctx
+        kind = node.attrib.get("type")
+        if kind not in _SHAPE_PARAMS:
+            raise ctx.error(
+                node, f"is not supported (supported shape types: {', '.join(SHAPE_TYPES)})"
+            )
+        props = Props(ctx, node, _SHAPE_PARAMS[kind], nested=("bsdf", "ref", "emitter"))
+        m = props.transform("to_world")
+        m = np.eye(4) if m is None else m
+        fields: dict[str, object] = {"type": kind}
+        if kind == "sphere":  # Mitsuba: to_world @ translate(center) @ scale(radius)
+            radius = props.float("radius", 1.0)
+            if radius <= 0:
+                raise ctx.error(props.where("radius"), f"must be positive, got {radius}")
+            local = np.diag([radius, radius, radius, 1.0])
+            local[:3, 3] = props.vec3("center", (0.0, 0.0, 0.0))
+            m = m @ local
+        if kind in ("obj", "ply"):
+            fields["type"] = "file"
+            fields["filename"] = self._mesh_filename(props, kind)
+            props.bool("flip_tex_coords", True)  # UVs are unused (no textures)
+        if "face_normals" in _SHAPE_PARAMS[kind]:
+            fields["face_normals"] = props.bool("face_normals", False)
+        bsdfs = [c for c in props.nested if c.tag in ("bsdf", "ref")]
+        emitters = [c for c in props.nested if c.tag == "emitter"]
+        if len(bsdfs) > 1:
+            raise ctx.error(bsdfs[1], "is a second BSDF of this shape (only one is allowed)")
+        if len(emitters) > 1:
+            raise ctx.error(emitters[1], "is a second emitter of this shape (only one is allowed)")
+        fields["material"] = self._shape_material(node, bsdfs[0] if bsdfs else None)
+        if emitters:
+            fields["emission"] = self._area(emitters[0])
+        flip = props.bool("flip_normals", False)
+        self.shapes.append(
+            build(ctx, node, Shape, to_world=matrix4(m), flip_normals=flip, **fields)
+        )
+        self.shape_lines.append(node.line)
+
+    def _mesh_filename(self, props: Props, kind: str) -> str:
+        if not props.has("filename"):
+            raise self.ctx.error(props.node, 'needs <string name="filename" value="..."/>')
+        filename = props.string("filename", "")
+        where = props.where("filename")
+        if Path(filename).suffix.lower() != f".{kind}":
+            raise self.ctx.error(
+                where,
+                f'names "{filename}", which is not a .{kind} file (shape type "{kind}"'
+                " reads only that format)",
+            )
+        if not (self.path.parent / filename).is_file():
+            raise self.ctx.error(
+                where, f'names a missing mesh file "{filename}" (looked in {self.path.parent})'
+            )
+        return filename
+
+    def _shape_material(self, shape: Node, bsdf: Node | None) -> str:
+        mats = self.bsdfs.materials
+        if bsdf is None:
+            if mats.setdefault(DEFAULT_MATERIAL, Diffuse()) != Diffuse():
+                raise self.ctx.error(
+                    shape,
+                    f"has no BSDF, but the id '{DEFAULT_MATERIAL}' reserved for the default"
+                    " diffuse BSDF is taken",
+                )
+            return DEFAULT_MATERIAL
+        if bsdf.tag == "ref":
+            self.bsdfs.ref(bsdf)
+            return bsdf.attrib["id"]
+        name = bsdf.attrib.get("id")
+        if name is not None and self.bsdfs.taken(name):
+            raise self.ctx.error(bsdf, f"reuses id '{name}'")
+        if name is None:
+            base = f"{shape.attrib.get('id', f'shape{len(self.shapes)}')}_bsdf"
+            name, i = base, 1
+            while self.bsdfs.taken(name):
+                name, i = f"{base}{i}", i + 1
+        mats[name] = self.bsdfs.parse(bsdf)
+        return name
+
+    # -- emitters ----------------------------------------------------------------------
+
+    def _area(self, node: Node) -> tuple[float, float, float]:
+        if node.attrib.get("type") != "area":
+            raise self.ctx.error(node, 'is not supported inside a <shape> (only type="area")')
+        props = Props(self.ctx, node, ("radiance", "sampling_weight"))
+        props.ignore("sampling_weight", "a sampling strategy, no effect on the image")
+        return props.rgb("radiance", _ONE)
+
+    def _emitter(self, node: Node) -> Light:
+        ctx = self.ctx
+        kind = node.attrib.get("type", "")
+        if kind == "area":
+            raise ctx.error(node, "must be nested inside the <shape> it makes emissive")
+        if kind not in _EMITTER_PARAMS:
+            raise ctx.error(
+                node,
+                f"is not supported (supported emitter types: {', '.join(EMITTER_TYPES)},"
+                " and area inside a shape)",
+            )
+        props = Props(ctx, node, _EMITTER_PARAMS[kind])
+        props.ignore("sampling_weight", "a sampling strategy, no effect on the image")
+        if kind == "constant":
+            return build(ctx, node, ConstantLight, radiance=props.rgb("radiance", _ONE))
+        m = props.transform("to_world")
+        intensity = props.rgb("intensity", _ONE)
+        if kind == "point":
+            if m is not None and props.has("position"):
+                raise ctx.error(node, "cannot have both 'position' and 'to_world'")
+            pos = props.vec3("position", (0.0, 0.0, 0.0)) if m is None else tuple(m[:3, 3])
+            return build(ctx, node, PointLight, position=pos, intensity=intensity)
+        cutoff = props.float("cutoff_angle", 20.0)
+        beam = props.float("beam_width", 0.0) if props.has("beam_width") else None
+        return build(
+            ctx, node, SpotLight, to_world=matrix4(np.eye(4) if m is None else m),
+            intensity=intensity, cutoff_angle=cutoff, beam_width=beam,
+        )  # fmt: skip
