@@ -44,11 +44,25 @@ class Hit:
     prim: np.ndarray  # (n,) int64 triangle id (0 where missed)
     p: np.ndarray  # (n, 3) float64 hit point
     ng: np.ndarray  # (n, 3) float64 unit geometric normal (winding order)
-    ns: np.ndarray  # (n, 3) float64 unit shading normal, same hemisphere as ng
-    uv: np.ndarray  # (n, 2) float64 texture coordinates
+    ns: np.ndarray  # (n, 3) float64 unit shading normal (interpolated vertex normals)
     bary: np.ndarray  # (n, 2) float64 Embree barycentrics (u, v)
     material: np.ndarray  # (n,) int32
     light: np.ndarray  # (n,) int32 area light id or -1
+    scene: CompiledScene | None = None
+
+    @property
+    def geometry(self) -> np.ndarray:
+        """(n,) int32 Embree geometry ids: the whole scene is one triangle soup."""
+        return np.where(self.valid, 0, -1).astype(np.int32)
+
+    @property
+    def uv(self) -> np.ndarray:
+        """(n, 2) float64 interpolated texture coordinates (computed on demand:
+        no material reads them yet, so the hot path never pays for them)."""
+        assert self.scene is not None
+        tri = self.scene.indices[self.prim]
+        w = np.column_stack([1.0 - self.bary.sum(axis=1), self.bary])
+        return np.einsum("nk,nkj->nj", w, self.scene.uvs[tri])
 
     @property
     def n(self) -> int:
@@ -71,6 +85,14 @@ class Accel:
         self.tri_area = 0.5 * length
         self.tri_ng = ng / np.maximum(length, 1e-300)[:, None]  # (F, 3)
         self.tri_degenerate = length <= 0.0
+        # Hit points and shading normals are v0 + u e1 + v e2: three gathers per query.
+        self._v0 = np.ascontiguousarray(p[:, 0])
+        self._e1 = np.ascontiguousarray(p[:, 1] - p[:, 0])
+        self._e2 = np.ascontiguousarray(p[:, 2] - p[:, 0])
+        nv = scene.normals[scene.indices]
+        self._n0 = np.ascontiguousarray(nv[:, 0])
+        self._dn1 = np.ascontiguousarray(nv[:, 1] - nv[:, 0])
+        self._dn2 = np.ascontiguousarray(nv[:, 2] - nv[:, 0])
         self.rays = 0
         self.embree_seconds = 0.0
         # The BVH is built lazily on the first query: build it now so that its
@@ -96,28 +118,15 @@ class Accel:
         valid = prim_raw >= 0
         prim = np.where(valid, prim_raw, 0)
         valid &= ~self.tri_degenerate[prim]
-        b = np.stack([out["u"], out["v"]], axis=1).astype(np.float64)  # type: ignore[index]
-        b0 = 1.0 - b[:, 0] - b[:, 1]
-        tri = s.indices[prim]  # (n, 3)
-        p = (
-            b0[:, None] * s.vertices[tri[:, 0]]
-            + b[:, 0:1] * s.vertices[tri[:, 1]]
-            + b[:, 1:2] * s.vertices[tri[:, 2]]
-        )
+        u = out["u"].astype(np.float64)  # type: ignore[index]
+        v = out["v"].astype(np.float64)  # type: ignore[index]
+        p = self._v0[prim] + u[:, None] * self._e1[prim] + v[:, None] * self._e2[prim]
         ng = self.tri_ng[prim]
-        ns_raw = (
-            b0[:, None] * s.normals[tri[:, 0]]
-            + b[:, 0:1] * s.normals[tri[:, 1]]
-            + b[:, 1:2] * s.normals[tri[:, 2]]
-        )
+        ns_raw = self._n0[prim] + u[:, None] * self._dn1[prim] + v[:, None] * self._dn2[prim]
         ns = _shading_normal(ns_raw, ng, s.tri_flat[prim])
-        uv = (
-            b0[:, None] * s.uvs[tri[:, 0]]
-            + b[:, 0:1] * s.uvs[tri[:, 1]]
-            + b[:, 1:2] * s.uvs[tri[:, 2]]
-        )
         t = np.where(valid, np.einsum("ij,ij->i", p - o, d), np.inf)
-        return Hit(valid, t, prim, p, ng, ns, uv, b, s.tri_material[prim], s.tri_light[prim])
+        bary = np.column_stack([u, v])
+        return Hit(valid, t, prim, p, ng, ns, bary, s.tri_material[prim], s.tri_light[prim], s)
 
     def occluded(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray) -> np.ndarray:
         """(n,) bool: something blocks o + t d for t in (0, tmax). d unit, float64."""
@@ -152,8 +161,7 @@ def _empty_hit() -> Hit:
     z = np.zeros(0)
     z3 = np.zeros((0, 3))
     zi = np.zeros(0, np.int32)
-    return Hit(np.zeros(0, bool), z, np.zeros(0, np.int64), z3, z3, z3,
-               np.zeros((0, 2)), np.zeros((0, 2)), zi, zi)  # fmt: skip
+    return Hit(np.zeros(0, bool), z, np.zeros(0, np.int64), z3, z3, z3, np.zeros((0, 2)), zi, zi)
 
 
 class AccelCache:

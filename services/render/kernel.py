@@ -37,7 +37,7 @@ class RenderSettings:
     integrator: str = "pt"
     spp: int = 16
     mpp: float = 16.0
-    chains: int = 256
+    chains: int = 8192
     bootstrap: int = 100_000
     p_large: float = 0.3
     seed: int = 0

@@ -38,3 +38,21 @@ def to_world(n: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Local vectors w (k, 3) in the frame around n (k, 3) back to world space."""
     s, t = coordinate_system(n)
     return s * w[:, 0:1] + t * w[:, 1:2] + n * w[:, 2:3]
+
+
+class Frame:
+    """Shading frames around unit normals n (k, 3), built once and used both ways."""
+
+    __slots__ = ("s", "t", "n")
+
+    def __init__(self, n: np.ndarray) -> None:
+        self.s, self.t = coordinate_system(n)
+        self.n = n
+
+    def to_local(self, w: np.ndarray) -> np.ndarray:
+        return np.column_stack([np.einsum("ij,ij->i", w, self.s),
+                                np.einsum("ij,ij->i", w, self.t),
+                                np.einsum("ij,ij->i", w, self.n)])  # fmt: skip
+
+    def to_world(self, w: np.ndarray) -> np.ndarray:
+        return self.s * w[:, 0:1] + self.t * w[:, 1:2] + self.n * w[:, 2:3]

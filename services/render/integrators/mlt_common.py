@@ -31,7 +31,7 @@ from .subpath import camera_dims, light_dims
 BOOTSTRAP_BLOCK = 4096
 DOMAIN_RESAMPLE = 3
 DOMAIN_DIRECT = 4
-CHAINS_PER_UNIT = 512
+CHAINS_PER_UNIT = 4096
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 Contribution = Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray, int]]
 

@@ -20,7 +20,7 @@ from ..film import Film
 from ..lights import LightSampler
 from ..sampling import power_heuristic
 from ..scene.compiled import CompiledScene
-from .common import RADIANCE, SceneContext, to_local, to_world
+from .common import RADIANCE, Frame, SceneContext
 
 RR_DEPTH = 5
 
@@ -82,19 +82,20 @@ def trace_paths(
         if k == 0:
             break
         u = rng.random((k, 6))
-        wo = to_local(ns, -d)
+        frame = Frame(ns)
+        wo = frame.to_local(-d)
         delta = mt.is_delta[mid]
 
         # Next-event estimation toward a light (skipped for delta BSDFs).
         nee = ~delta
         if not lights.empty and np.any(nee):
-            L_nee = _next_event(ctx, p[nee], ng[nee], ns[nee], wo[nee], mid[nee], u[nee, :3])
+            L_nee = _next_event(ctx, p[nee], ng[nee], frame, nee, wo[nee], mid[nee], u[nee, :3])
             L[lane[nee]] += beta[nee] * L_nee
 
         # BSDF sampling for the next bounce.
         bs = bsdfs.sample(mt, mid, wo, u[:, 3], u[:, 4:6], RADIANCE)
         beta = beta * bs.weight
-        wi = to_world(ns, bs.wi)
+        wi = frame.to_world(bs.wi)
         alive = bs.valid & (beta.max(axis=1) > 0)
         if depth + 1 >= RR_DEPTH:
             q = np.minimum(beta.max(axis=1), 0.95)
@@ -114,18 +115,21 @@ def _next_event(
     ctx: SceneContext,
     p: np.ndarray,
     ng: np.ndarray,
-    ns: np.ndarray,
+    frame: Frame,
+    sel: np.ndarray,
     wo: np.ndarray,
     mid: np.ndarray,
     u: np.ndarray,
 ) -> np.ndarray:
-    """Light-sampled direct radiance with MIS; (k, 3). u: (k, 3) uniforms."""
+    """Light-sampled direct radiance with MIS; (k, 3). u: (k, 3) uniforms.
+
+    ``frame`` holds the shading frames of all lanes; ``sel`` picks this call's lanes.
+    """
     mt = ctx.scene.materials
     ls = ctx.lights.sample_li(p, u[:, 0], u[:, 1:3])
-    wi = to_local(ns, ls.wi)
+    wi = np.column_stack([np.einsum("ij,ij->i", ls.wi, f[sel]) for f in (frame.s, frame.t, frame.n)])
     f = bsdfs.eval(mt, mid, wo, wi, RADIANCE)
-    contrib = f * (np.abs(wi[:, 2]) * ls.Li.max(axis=1) > 0)[:, None]
-    ok = (ls.pdf > 0) & (contrib.max(axis=1) > 0)
+    ok = (ls.pdf > 0) & (f.max(axis=1) > 0) & (ls.Li.max(axis=1) > 0) & (wi[:, 2] != 0)
     out = np.zeros_like(p)
     if not np.any(ok):
         return out

@@ -44,10 +44,14 @@ def stream_keys(seed: int, domain: int, index: np.ndarray) -> np.ndarray:
         return mix64(base + np.asarray(index, dtype=np.uint64) * _M2)
 
 
-def uniforms(keys: np.ndarray, counter: int, dims: int) -> np.ndarray:
-    """(n, dims) float64 uniforms in [0, 1) at position ``counter`` of each stream."""
+def uniforms(keys: np.ndarray, counter: int, dims: int, first: int = 0, count: int | None = None
+             ) -> np.ndarray:  # fmt: skip
+    """(n, count) float64 uniforms in [0, 1): columns [first, first + count) of block
+    ``counter`` (``dims`` numbers per block) of each stream."""
+    count = dims - first if count is None else count
     with np.errstate(over="ignore"):
-        pos = np.uint64(counter) * np.uint64(dims) + np.arange(dims, dtype=np.uint64)
+        cols = np.arange(first, first + count, dtype=np.uint64)
+        pos = np.uint64(counter) * np.uint64(dims) + cols
         x = mix64(keys[:, None] + (pos[None, :] + np.uint64(1)) * GOLDEN)
     return (x >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
 
@@ -93,10 +97,16 @@ def propose(
     Gaussian when ``sigma`` is given).
     """
     n, D = x.shape
-    u = uniforms(keys, step, 2 + 2 * D)
+    block = 2 + 2 * D  # [large?, accept, D fresh values, D perturbation values]
+    u = uniforms(keys, step, block, 0, 2)
     large = u[:, 0] < p_large
-    fresh = u[:, 2 : 2 + D]
-    u_small = u[:, 2 + D :]
-    small = gaussian_perturb(x, u_small, sigma) if sigma else kelemen_perturb(x, u_small, s1, s2)
-    y = np.where(large[:, None], fresh, small)
+    y = np.empty_like(x)
+    # Only the numbers a lane uses are generated: fresh ones for large steps,
+    # perturbations for small ones (their stream positions stay fixed).
+    y[large] = uniforms(keys[large], step, block, 2, D)
+    small = ~large
+    u_small = uniforms(keys[small], step, block, 2 + D, D)
+    x_small = x[small]
+    y[small] = (gaussian_perturb(x_small, u_small, sigma) if sigma
+                else kelemen_perturb(x_small, u_small, s1, s2))  # fmt: skip
     return y, large, u[:, 1]

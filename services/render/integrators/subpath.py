@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import bsdfs
 from ..accel import offset_ray_origin
-from .common import IMPORTANCE, RADIANCE, SceneContext, to_local, to_world
+from .common import IMPORTANCE, RADIANCE, Frame, SceneContext
 
 CAMERA = 0
 LIGHT = 1
@@ -105,31 +105,32 @@ def random_walk(ctx: SceneContext, path: Subpaths, o, d, beta, pdf_dir, start: i
         hit = ctx.accel.intersect(o, d)
         ok = hit.valid
         lane, d, beta, pdf_fwd = lane[ok], d[ok], beta[ok], pdf_fwd[ok]
-        prev_p = path.p[lane, v - 1]
+        prev_p = path.p[:, v - 1][lane]
         p, ng, ns = hit.p[ok], hit.ng[ok], hit.ns[ok]
-        path.kind[lane, v] = SURFACE
-        path.p[lane, v], path.ng[lane, v], path.ns[lane, v] = p, ng, ns
-        path.wo[lane, v] = -d
-        path.beta[lane, v] = beta
-        path.mid[lane, v] = mid = hit.material[ok]
-        path.light[lane, v] = hit.light[ok]
-        path.pdf_fwd[lane, v] = convert_density(pdf_fwd, prev_p, p, ng)
+        path.kind[:, v][lane] = SURFACE
+        path.p[:, v][lane], path.ng[:, v][lane], path.ns[:, v][lane] = p, ng, ns
+        path.wo[:, v][lane] = -d
+        path.beta[:, v][lane] = beta
+        path.mid[:, v][lane] = mid = hit.material[ok]
+        path.light[:, v][lane] = hit.light[ok]
+        path.pdf_fwd[:, v][lane] = convert_density(pdf_fwd, prev_p, p, ng)
         path.count[lane] = v + 1
         go = path.count[lane] < limit[lane]
         lane, d, beta, p, ng, ns, mid = lane[go], d[go], beta[go], p[go], ng[go], ns[go], mid[go]
         if lane.size == 0:
             break
-        wo_l = to_local(ns, -d)
+        frame = Frame(ns)
+        wo_l = frame.to_local(-d)
         u = U[lane, 3 * b : 3 * b + 3]
         bs = bsdfs.sample(mt, mid, wo_l, u[:, 0], u[:, 1:3], mode)
-        wi = to_world(ns, bs.wi)
+        wi = frame.to_world(bs.wi)
         pdf_rev = np.where(bs.delta, 0.0, bsdfs.pdf(mt, mid, bs.wi, wo_l))
         weight = bs.weight
         if mode == IMPORTANCE:
             weight = weight * shading_correction(ns, ng, -d, wi)[:, None]
-        path.delta[lane, v] = bs.delta
-        path.pdf_rev[lane, v - 1] = convert_density(pdf_rev, p, path.p[lane, v - 1],
-                                                    path.ng[lane, v - 1])  # fmt: skip
+        path.delta[:, v][lane] = bs.delta
+        path.pdf_rev[:, v - 1][lane] = convert_density(pdf_rev, p, path.p[:, v - 1][lane],
+                                                    path.ng[:, v - 1][lane])  # fmt: skip
         alive = bs.valid & (weight.max(axis=1) > 0)
         beta = beta * weight
         pdf_fwd = np.where(bs.delta, 0.0, bs.pdf)
