@@ -37,7 +37,7 @@ class RenderSettings:
     integrator: str = "pt"
     spp: int = 16
     mpp: float = 16.0
-    chains: int = 8192
+    chains: int = 2048
     bootstrap: int = 100_000
     p_large: float = 0.3
     seed: int = 0
@@ -118,9 +118,12 @@ class BootstrapPart(_Blob):
 
 @dataclass
 class Normalization(_Blob):
-    b: float
+    b: float  # the bootstrap's estimate (the image uses mlt_common.final_b)
     chain_start: np.ndarray  # (chains,) int64 bootstrap sample index per chain
     chain_depth: np.ndarray  # (chains,) int64 (mmlt), else zeros
+    direct: float = 0.0  # b's share from directly visible emitters
+    b_sum: np.ndarray = field(default_factory=lambda: np.zeros(1))  # (M+1,) per path length
+    b_n: np.ndarray = field(default_factory=lambda: np.zeros(1))  # (M+1,) sample counts
 
 
 # -- scene loading and per-process context ------------------------------------------------
@@ -258,9 +261,12 @@ def assemble(
     if s.integrator in ("pt", "bdpt"):
         img = total.film / max(c.get("samples", 0.0) / (w * h), 1e-300)
     else:
+        from .integrators.mlt_common import final_b
+
         assert norm is not None
         mutations = max(c.get("mutations", 0.0), 1.0)
-        img = total.film * (norm.b * (w * h) / mutations)
+        b = final_b(norm, c)
+        img = total.film * (b * (w * h) / mutations)
     meta: dict[str, object] = {
         "integrator": s.integrator,
         "seed": s.seed,
@@ -277,7 +283,8 @@ def assemble(
         "settings": s.to_dict(),
     }
     if norm is not None:
-        meta["b"] = norm.b
+        meta["b"] = b
+        meta["b_bootstrap"] = norm.b
     return img.astype(np.float32), meta
 
 
@@ -296,3 +303,53 @@ def timing_summary(total: UnitResult, wall_seconds: float) -> dict[str, float]:
         "acceptance": c.get("accepted", 0.0) / max(c.get("mutations", 0.0), 1.0),
         "nonfinite": c.get("nonfinite", 0.0),
     }
+
+
+def fit_to_time(scene: CompiledScene, s: RenderSettings, seconds: float, workers: int = 1,
+                probe_seconds: float = 2.0) -> RenderSettings:  # fmt: skip
+    """Settings whose plan should take about ``seconds`` of wall time on ``workers``
+    processes: a short probe measures this machine's throughput for the scene, then
+    spp (pt, bdpt) or mpp (MLT family, after the bootstrap's share) is scaled to fit.
+
+    The probe makes the *choice* of spp/mpp machine-dependent; the render for the
+    returned settings is still a deterministic function of them.
+    """
+    import dataclasses
+
+    w, h, _ = s.resolved(scene)
+    n_pix = w * h
+    ctx = context(scene, s)
+    t0 = time.perf_counter()
+    if s.integrator in ("pt", "bdpt"):
+        probe = dataclasses.replace(s, spp=1)
+        total, done = 0, 0.0
+        while time.perf_counter() - t0 < probe_seconds and done < n_pix:
+            r = _run_probe(ctx, probe, w, h)
+            total += int(r)
+            done += r
+        rate = done / max(time.perf_counter() - t0, 1e-9)
+        spp = max(1, int(rate * seconds * workers / n_pix))
+        return dataclasses.replace(s, spp=spp, time_budget=seconds)
+    from .integrators import mlt_common
+
+    rate, boot_rate = mlt_common.probe_rates(ctx, s, probe_seconds)
+    boot_time = s.bootstrap / max(boot_rate * workers, 1e-9)
+    left = max(seconds - boot_time, 0.25 * seconds)
+    mpp = max(rate * left * workers / n_pix, 1.0 / n_pix)
+    return dataclasses.replace(s, mpp=float(mpp), time_budget=seconds)
+
+
+def _run_probe(ctx: SceneContext, s: RenderSettings, w: int, h: int) -> float:
+    """Trace one batch of samples and return how many were traced."""
+    from .film import Film
+
+    film = Film(w, h)
+    n = min(w * h, 1 << 15)
+    rng = unit_rng(s.seed, 99, 0)
+    if s.integrator == "pt":
+        st = pt.render_samples(ctx, film, 0, n, rng, s.resolved(ctx.scene)[2])
+    else:
+        from .integrators import bdpt
+
+        st = bdpt.render_samples(ctx, film, 0, n, rng, s.resolved(ctx.scene)[2])
+    return float(st.samples)

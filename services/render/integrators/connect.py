@@ -69,14 +69,14 @@ def _origin_pdf(ctx: SceneContext, light) -> np.ndarray:
 _FIELDS = ("kind", "p", "ng", "ns", "wo", "beta", "mid", "light", "delta")
 
 
-def _gather(path: Subpaths, i: np.ndarray) -> dict[str, np.ndarray]:
-    """Copies of vertex i[lane] of every lane (clamped at 0), one array per field."""
+def _gather(path: Subpaths, lanes: np.ndarray, i: np.ndarray) -> dict[str, np.ndarray]:
+    """Vertex i[j] of lane lanes[j] (i clamped at 0), one array per field."""
     i = np.maximum(i, 0)
     n, K = path.kind.shape
-    if n and np.all(i == i[0]):  # one strategy for all lanes: plain slices
+    if lanes.size == n and n and np.all(i == i[0]):  # one strategy for all lanes: slices
         return {k: getattr(path, k)[:, int(i[0])].copy() for k in _FIELDS}
-    flat = np.arange(n) * K + i
-    return {k: getattr(path, k).reshape(n * K, -1)[flat].reshape((n, *getattr(path, k).shape[2:]))
+    flat = lanes * K + i
+    return {k: getattr(path, k).reshape(n * K, -1)[flat].reshape((flat.size, *getattr(path, k).shape[2:]))
             for k in _FIELDS}  # fmt: skip
 
 
@@ -86,18 +86,26 @@ def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, s: np.ndarray, t: np
 
     Lanes whose subpaths are too short, or whose strategy cannot contribute, get 0.
     """
-    n = s.shape[0]
-    out_L = np.zeros((n, 3))
+    n_all = s.shape[0]
+    out_L = np.zeros((n_all, 3))
+    out_pixel = np.full(n_all, -1, np.int64)
+    valid = (t <= cam.count) & (s <= lp.count) & (t >= 1) & ~((s == 1) & (t == 1))
+    # From here on, arrays hold only the lanes whose subpaths are long enough.
+    lanes = np.nonzero(valid)[0]
+    if lanes.size == 0:
+        return Connection(out_L, out_pixel, 0)
+    n = lanes.size
+    s, t, u = s[lanes], t[lanes], u[lanes]
     pixel = np.full(n, -1, np.int64)
-    ok = (t <= cam.count) & (s <= lp.count) & (t >= 1) & ~((s == 1) & (t == 1))
-    pt, ptm = _gather(cam, t - 1), _gather(cam, t - 2)
-    qs, qsm = _gather(lp, s - 1), _gather(lp, s - 2)
+    ok = np.ones(n, bool)
+    pt, ptm = _gather(cam, lanes, t - 1), _gather(cam, lanes, t - 2)
+    qs, qsm = _gather(lp, lanes, s - 1), _gather(lp, lanes, s - 2)
     mt = ctx.scene.materials
     surf_pt = (pt["kind"] == SURFACE) & ~mt.is_delta[pt["mid"]]
     surf_qs = (qs["kind"] == SURFACE) & ~mt.is_delta[qs["mid"]]
     L = np.zeros((n, 3))
     qs_pdf_fwd = np.zeros(n)  # light-origin density of a resampled light vertex (s == 1)
-    delta_light = lp.delta_light.copy()  # is light vertex 0 a point or spot light
+    delta_light = lp.delta_light[lanes]  # is light vertex 0 a point or spot light
     vis_a = np.zeros((n, 3))  # segment endpoints to test for visibility
     vis_b = np.zeros((n, 3))
     vis_na = np.zeros((n, 3))
@@ -170,23 +178,26 @@ def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, s: np.ndarray, t: np
         idx = np.nonzero(check)[0]
         live[idx[blocked]] = False
     if np.any(live):
-        w = mis_weight(ctx, cam, lp, s, t, pt, ptm, qs, qsm, qs_pdf_fwd, delta_light, live)
-        out_L[live] = L[live] * w[:, None]
+        w = mis_weight(ctx, cam, lp, lanes, s, t, pt, ptm, qs, qsm, qs_pdf_fwd, delta_light, live)
+        out_L[lanes[live]] = L[live] * w[:, None]
     pixel[~live] = -1
-    return Connection(out_L, pixel, rays)
+    out_pixel[lanes] = pixel
+    return Connection(out_L, out_pixel, rays)
 
 
-def mis_weight(ctx, cam: Subpaths, lp: Subpaths, s, t, pt, ptm, qs, qsm, qs_pdf_fwd,
+def mis_weight(ctx, cam: Subpaths, lp: Subpaths, lanes, s, t, pt, ptm, qs, qsm, qs_pdf_fwd,
                delta_light, live: np.ndarray) -> np.ndarray:  # fmt: skip
-    """pbrt-v4's MISWeight for the lanes in ``live``; returns (k,) weights."""
+    """pbrt-v4's MISWeight for the connections in ``live`` (their subpaths are rows
+    ``lanes[live]`` of cam and lp); returns (k,) weights."""
     idx = np.nonzero(live)[0]
+    rows_all = lanes[idx]
     s, t = s[idx], t[idx]
     g = {k: {a: v[idx] for a, v in d.items()} for k, d in
          (("pt", pt), ("ptm", ptm), ("qs", qs), ("qsm", qsm))}  # fmt: skip
     pt, ptm, qs, qsm = g["pt"], g["ptm"], g["qs"], g["qsm"]
     k = idx.size
-    c_fwd, c_rev, c_delta = cam.pdf_fwd[idx].copy(), cam.pdf_rev[idx].copy(), cam.delta[idx].copy()
-    l_fwd, l_rev, l_delta = lp.pdf_fwd[idx].copy(), lp.pdf_rev[idx].copy(), lp.delta[idx].copy()
+    c_fwd, c_rev, c_delta = cam.pdf_fwd[rows_all], cam.pdf_rev[rows_all], cam.delta[rows_all]
+    l_fwd, l_rev, l_delta = lp.pdf_fwd[rows_all], lp.pdf_rev[rows_all], lp.delta[rows_all]
     rows = np.arange(k)
     i_pt, i_ptm = np.maximum(t - 1, 0), np.maximum(t - 2, 0)
     i_qs, i_qsm = np.maximum(s - 1, 0), np.maximum(s - 2, 0)

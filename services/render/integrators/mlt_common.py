@@ -31,7 +31,7 @@ from .subpath import camera_dims, light_dims
 BOOTSTRAP_BLOCK = 4096
 DOMAIN_RESAMPLE = 3
 DOMAIN_DIRECT = 4
-CHAINS_PER_UNIT = 4096
+CHAINS_PER_UNIT = 1024
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 Contribution = Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray, int]]
 
@@ -177,19 +177,47 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
             "has no light that reaches the camera (check lights, emitter orientation, "
             "max_depth)"
         )
-    index = np.arange(w.size)
-    if s.integrator == "mmlt":
-        depth = 1 + index % M
-        b = float(sum(est[depth == d].mean() for d in range(2, M + 1) if np.any(depth == d)))
-    else:
-        b = float(est.mean())
-    b += float(sum(p.direct for p in parts))
+    bucket = _bucket(s, np.arange(w.size), M)
+    b_sum = np.bincount(bucket, weights=est, minlength=M + 1)
+    b_n = np.bincount(bucket, minlength=M + 1).astype(np.float64)
+    direct = float(sum(p.direct for p in parts))
     table = AliasTable(w)
     u = uniforms(stream_keys(s.seed, DOMAIN_RESAMPLE, np.arange(1)), 0, s.chains)[0]
     start = table.sample(u).astype(np.int64)
     depth0 = _depth_of(s, start, M)
     chain_depth = depth0 if depth0 is not None else np.zeros(s.chains, np.int64)
-    return Normalization(b=b, chain_start=start, chain_depth=chain_depth.astype(np.int64))
+    return Normalization(b=normalization_b(direct, b_sum, b_n), chain_start=start,
+                         chain_depth=chain_depth.astype(np.int64), direct=direct,
+                         b_sum=b_sum, b_n=b_n)  # fmt: skip
+
+
+def _bucket(s: Any, index: np.ndarray, M: int) -> np.ndarray:
+    """Which partial sum of b a sample feeds: its path length for mmlt, else 0.
+    Bucket 1 (one-edge paths) is the direct-emission grid's, so it stays empty."""
+    if s.integrator != "mmlt":
+        return np.zeros(index.size, np.int64)
+    return 1 + index % M
+
+
+def normalization_b(direct: float, b_sum: np.ndarray, b_n: np.ndarray) -> float:
+    """b = direct emission + sum over buckets of their mean estimate."""
+    used = b_n > 0
+    return float(direct + np.sum(b_sum[used] / b_n[used]))
+
+
+def final_b(norm: Any, counts: dict[str, float]) -> float:
+    """b pooled over the bootstrap and every large step the chains took.
+
+    A large step proposes a fresh uniform primary sample, so its contribution is
+    one more unbiased sample of b; a render has many times more of those than
+    the bootstrap had, and the pooled mean is still unbiased.
+    """
+    b_sum = np.asarray(norm.b_sum, dtype=np.float64).copy()
+    b_n = np.asarray(norm.b_n, dtype=np.float64).copy()
+    for d in range(b_sum.size):
+        b_sum[d] += counts.get(f"b_sum_{d}", 0.0)
+        b_n[d] += counts.get(f"b_n_{d}", 0.0)
+    return normalization_b(float(norm.direct), b_sum, b_n)
 
 
 def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any) -> tuple[np.ndarray, dict[str, float]]:
@@ -200,16 +228,22 @@ def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any) -> tuple[np.ndarra
     film = Film(w, h)
     stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains],
                        np.asarray(norm.chain_depth)[chains], mutations_per_chain(s, w * h),
-                       film, contrib, dims(M), M)  # fmt: skip
+                       film, contrib, dims(M), M, b=float(norm.b))  # fmt: skip
     stats["nonfinite"] += film.nonfinite
     return film.data, stats
 
 
 def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
                depth: np.ndarray, n_mutations: int, film: Film, contrib: Contribution,
-               D: int, M: int) -> dict[str, float]:  # fmt: skip
-    """Advance chains (n,) in lockstep for n_mutations each, splatting into film."""
+               D: int, M: int, b: float = 1.0) -> dict[str, float]:  # fmt: skip
+    """Advance chains (n,) in lockstep for n_mutations each, splatting into film.
+
+    options["kelemen_weights"] switches to Kelemen et al.'s large-step weighting:
+    splats (a + large) / (I(y) + p_large b) and (1 - a) / (I(x) + p_large b),
+    which pulls large-step samples toward plain BDPT weights in dark regions.
+    """
     opts = s.options or {}
+    kelemen = bool(opts.get("kelemen_weights", False))
     depth_arg = depth if s.integrator == "mmlt" else None
     keys = stream_keys(s.seed, DOMAIN_CHAIN, chains)
     # ---- chain state (one row per chain) -----------------------------------------
@@ -228,8 +262,15 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
         C_y = np.where(bad[:, None, None], 0.0, C_y)
         a = np.where(I_x > 0, np.minimum(1.0, I_y / np.where(I_x > 0, I_x, 1.0)), 1.0)
         a = np.where(I_y > 0, a, 0.0)
-        splat(film, pix_y, C_y, np.where(I_y > 0, a / np.where(I_y > 0, I_y, 1.0), 0.0))
-        splat(film, pix_x, C_x, np.where(I_x > 0, (1 - a) / np.where(I_x > 0, I_x, 1.0), 0.0))
+        if kelemen:
+            w_y = (a + large) / (I_y + s.p_large * b)
+            w_x = (1 - a) / (I_x + s.p_large * b)
+        else:
+            w_y = np.where(I_y > 0, a / np.where(I_y > 0, I_y, 1.0), 0.0)
+            w_x = np.where(I_x > 0, (1 - a) / np.where(I_x > 0, I_x, 1.0), 0.0)
+        splat(film, pix_y, C_y, w_y)
+        splat(film, pix_x, C_x, w_x)
+        _pool_large_steps(counts, ctx, s, large, I_y, C_y, depth)
         acc = u_acc < a
         X = np.where(acc[:, None], Y, X)
         pix_x = np.where(acc[:, None], pix_y, pix_x)
@@ -241,3 +282,51 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
         counts["large_accepted"] += float(np.count_nonzero(acc & large))
         counts["vertices"] += verts
     return counts
+
+
+def _pool_large_steps(counts: dict[str, float], ctx: SceneContext, s: Any, large: np.ndarray,
+                      I_y: np.ndarray, C_y: np.ndarray, depth: np.ndarray) -> None:  # fmt: skip
+    """Add the large steps' contributions to b's partial sums (see final_b)."""
+    if s.integrator == "mmlt":
+        keep = large & (depth > 1)  # one-edge paths: the direct-emission grid's
+        est, bucket = I_y[keep], depth[keep]
+    else:
+        direct = C_y[:, 0] @ LUMINANCE if ctx.lights.has_area else 0.0
+        keep = large
+        est = (I_y - direct)[keep]
+        bucket = np.zeros(est.size, np.int64)
+    if est.size == 0:
+        return
+    sums = np.bincount(bucket, weights=est)
+    ns = np.bincount(bucket)
+    for d in np.nonzero(ns)[0]:
+        counts[f"b_sum_{d}"] = counts.get(f"b_sum_{d}", 0.0) + float(sums[d])
+        counts[f"b_n_{d}"] = counts.get(f"b_n_{d}", 0.0) + float(ns[d])
+
+
+def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float]:
+    """(mutations/s, bootstrap samples/s) on one core, measured for ~seconds."""
+    import time
+
+    contrib, dims = _integrator(s.integrator)
+    _, _, M = s.resolved(ctx.scene)
+    n = min(CHAINS_PER_UNIT, s.chains)
+    t0 = time.perf_counter()
+    part = run_bootstrap(ctx, s, 0, min(BOOTSTRAP_BLOCK, s.bootstrap))
+    boot_rate = part.weights.size / max(time.perf_counter() - t0, 1e-9)
+    if not np.any(part.weights > 0):
+        return 1e5, boot_rate  # the real bootstrap will report the missing light
+    table = AliasTable(part.weights)
+    start = table.sample(uniforms(stream_keys(s.seed, 98, np.arange(1)), 0, n)[0])
+    depth = _depth_of(s, start, M)
+    film = Film(*s.resolved(ctx.scene)[:2])
+    # Time a few mutations after the (one-off) evaluation of the start states.
+    chain_depth = depth if depth is not None else start * 0
+    t1 = time.perf_counter()
+    run_chains(ctx, s, np.arange(n), start, chain_depth, 1, film, contrib, dims(M), M)
+    t_one = time.perf_counter() - t1
+    k = int(np.clip(seconds * 0.5 / max(t_one / 2, 1e-9), 2, 50))
+    t2 = time.perf_counter()
+    run_chains(ctx, s, np.arange(n), start, chain_depth, k, film, contrib, dims(M), M)
+    rate = (k - 1) * n / max(time.perf_counter() - t2 - t_one / 2, 1e-9)
+    return rate, boot_rate
