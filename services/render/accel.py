@@ -89,6 +89,7 @@ class Accel:
         self._v0 = np.ascontiguousarray(p[:, 0])
         self._e1 = np.ascontiguousarray(p[:, 1] - p[:, 0])
         self._e2 = np.ascontiguousarray(p[:, 2] - p[:, 0])
+        self._all_flat = bool(np.all(scene.tri_flat))
         nv = scene.normals[scene.indices]
         self._n0 = np.ascontiguousarray(nv[:, 0])
         self._dn1 = np.ascontiguousarray(nv[:, 1] - nv[:, 0])
@@ -122,8 +123,11 @@ class Accel:
         v = out["v"].astype(np.float64)  # type: ignore[index]
         p = self._v0[prim] + u[:, None] * self._e1[prim] + v[:, None] * self._e2[prim]
         ng = self.tri_ng[prim]
-        ns_raw = self._n0[prim] + u[:, None] * self._dn1[prim] + v[:, None] * self._dn2[prim]
-        ns = _shading_normal(ns_raw, ng, s.tri_flat[prim])
+        if self._all_flat:
+            ns = ng
+        else:
+            ns_raw = self._n0[prim] + u[:, None] * self._dn1[prim] + v[:, None] * self._dn2[prim]
+            ns = _shading_normal(ns_raw, ng, s.tri_flat[prim])
         t = np.where(valid, np.einsum("ij,ij->i", p - o, d), np.inf)
         bary = np.column_stack([u, v])
         return Hit(valid, t, prim, p, ng, ns, bary, s.tri_material[prim], s.tri_light[prim], s)

@@ -118,7 +118,7 @@ class BootstrapPart(_Blob):
 
 @dataclass
 class Normalization(_Blob):
-    b: float  # the bootstrap's estimate (the image uses mlt_common.final_b)
+    b: float  # the normalization: the mean of I over primary sample space
     chain_start: np.ndarray  # (chains,) int64 bootstrap sample index per chain
     chain_depth: np.ndarray  # (chains,) int64 (mmlt), else zeros
     direct: float = 0.0  # b's share from directly visible emitters
@@ -212,7 +212,7 @@ def run_unit(
 def _run_sample_unit(
     ctx: SceneContext, s: RenderSettings, unit: int, w: int, h: int, depth: int
 ) -> tuple[np.ndarray, dict[str, float]]:
-    from ..render.film import Film
+    from .film import Film
 
     total = s.spp * w * h
     per = _samples_per_unit(total)
@@ -261,12 +261,9 @@ def assemble(
     if s.integrator in ("pt", "bdpt"):
         img = total.film / max(c.get("samples", 0.0) / (w * h), 1e-300)
     else:
-        from .integrators.mlt_common import final_b
-
         assert norm is not None
         mutations = max(c.get("mutations", 0.0), 1.0)
-        b = final_b(norm, c)
-        img = total.film * (b * (w * h) / mutations)
+        img = total.film * (norm.b * (w * h) / mutations)
     meta: dict[str, object] = {
         "integrator": s.integrator,
         "seed": s.seed,
@@ -283,8 +280,7 @@ def assemble(
         "settings": s.to_dict(),
     }
     if norm is not None:
-        meta["b"] = b
-        meta["b_bootstrap"] = norm.b
+        meta["b"] = norm.b
     return img.astype(np.float32), meta
 
 

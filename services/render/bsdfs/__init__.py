@@ -71,9 +71,24 @@ def _prepare(mt: MaterialTable, mid, wo) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 def _flip_z(v: np.ndarray, flip: np.ndarray) -> np.ndarray:
+    if not flip.any():
+        return np.asarray(v, dtype=np.float64)
     v = np.array(v, dtype=np.float64, copy=True)
     v[flip, 2] = -v[flip, 2]
     return v
+
+
+def _lanes(kind: np.ndarray, code: int) -> slice | np.ndarray:
+    """The lanes of one material kind: a full slice when every lane has it (the
+    common case of a scene or batch with one kind), so no gather/scatter is paid."""
+    hit = kind == code
+    if hit.all():
+        return slice(None)
+    return np.flatnonzero(hit)
+
+
+def _any(idx: slice | np.ndarray) -> bool:
+    return isinstance(idx, slice) or idx.size > 0
 
 
 def _finite_rows(a: np.ndarray) -> np.ndarray:
@@ -87,11 +102,11 @@ def eval(mt: MaterialTable, mid, wo, wi, mode=RADIANCE) -> np.ndarray:
     wo, wi = _flip_z(wo, flip), _flip_z(wi, flip)
     f = np.zeros((mid.shape[0], 3))
     with np.errstate(all="ignore"):
-        idx = np.flatnonzero(kind == DIFFUSE)
-        if idx.size:
+        idx = _lanes(kind, DIFFUSE)
+        if _any(idx):
             f[idx] = diffuse.eval(mt.reflectance[mid[idx]], wo[idx], wi[idx])
-        idx = np.flatnonzero(kind == ROUGHCONDUCTOR)
-        if idx.size:
+        idx = _lanes(kind, ROUGHCONDUCTOR)
+        if _any(idx):
             m = mid[idx]
             f[idx] = roughconductor.eval(
                 mt.reflectance[m], mt.eta[m], mt.k[m], mt.perfect_mirror[m],
@@ -109,11 +124,11 @@ def pdf(mt: MaterialTable, mid, wo, wi) -> np.ndarray:
     wo, wi = _flip_z(wo, flip), _flip_z(wi, flip)
     p = np.zeros(mid.shape[0])
     with np.errstate(all="ignore"):
-        idx = np.flatnonzero(kind == DIFFUSE)
-        if idx.size:
+        idx = _lanes(kind, DIFFUSE)
+        if _any(idx):
             p[idx] = diffuse.pdf(wo[idx], wi[idx])
-        idx = np.flatnonzero(kind == ROUGHCONDUCTOR)
-        if idx.size:
+        idx = _lanes(kind, ROUGHCONDUCTOR)
+        if _any(idx):
             m = mid[idx]
             p[idx] = roughconductor.pdf(mt.distribution[m], mt.alpha[m], wo[idx], wi[idx])
     return np.where(np.isfinite(p) & (p > 0.0), p, 0.0)
@@ -139,27 +154,27 @@ def sample(mt: MaterialTable, mid, wo, u1, u2, mode=RADIANCE) -> BSDFSample:
     transmission = np.zeros(n, bool)
     eta = np.ones(n)
     with np.errstate(all="ignore"):
-        idx = np.flatnonzero(kind == DIFFUSE)
-        if idx.size:
+        idx = _lanes(kind, DIFFUSE)
+        if _any(idx):
             r = diffuse.sample(mt.reflectance[mid[idx]], wo[idx], u2[idx])
             wi[idx], f[idx], p[idx], weight[idx], valid[idx] = r
-        idx = np.flatnonzero(kind == ROUGHCONDUCTOR)
-        if idx.size:
+        idx = _lanes(kind, ROUGHCONDUCTOR)
+        if _any(idx):
             m = mid[idx]
             r = roughconductor.sample(
                 mt.reflectance[m], mt.eta[m], mt.k[m], mt.perfect_mirror[m],
                 mt.distribution[m], mt.alpha[m], wo[idx], u2[idx],
             )  # fmt: skip
             wi[idx], f[idx], p[idx], weight[idx], valid[idx] = r
-        idx = np.flatnonzero(kind == CONDUCTOR)
-        if idx.size:
+        idx = _lanes(kind, CONDUCTOR)
+        if _any(idx):
             m = mid[idx]
             r = conductor.sample(
                 mt.reflectance[m], mt.eta[m], mt.k[m], mt.perfect_mirror[m], wo[idx]
             )
             wi[idx], f[idx], p[idx], weight[idx], valid[idx] = r
-        idx = np.flatnonzero(kind == DIELECTRIC)
-        if idx.size:
+        idx = _lanes(kind, DIELECTRIC)
+        if _any(idx):
             m = mid[idx]
             r = dielectric.sample(
                 mt.reflectance[m], mt.transmittance[m], mt.eta[m, 0], wo[idx], u1[idx],

@@ -266,28 +266,23 @@ def mis_weight(ctx, cam: Subpaths, lp: Subpaths, lanes, s, t, pt, ptm, qs, qsm, 
 
 
 def _ratio_sum(fwd, rev, delta, count, delta_light) -> np.ndarray:
-    """Sum of r_i along one subpath (pbrt's two loops in MISWeight).
+    """Sum of r_i along one subpath (pbrt's two loops in MISWeight), vectorized.
 
-    Camera side (delta_light None): i = count-1 .. 1. Light side: i = count-1 .. 0,
-    where vertex 0 counts unless it is a delta light.
+    r_i = prod_{i <= j < count} rev_j / fwd_j (zeros remapped to 1). Camera side
+    (delta_light None): i = count-1 .. 1. Light side: i = count-1 .. 0, where
+    vertex 0 counts unless it is a delta light. A term counts only if neither
+    vertex i nor i-1 is delta.
     """
     k, K = fwd.shape
-    rows = np.arange(k)
-    ri = np.ones(k)
-    total = np.zeros(k)
-    stop = 1 if delta_light is None else 0
-
-    def remap(x: np.ndarray) -> np.ndarray:
-        return np.where(x != 0, x, 1.0)
-
-    for j in range(1, K + 1):
-        i = count - j
-        m = i >= stop
-        if not np.any(m):
-            break
-        ii = np.maximum(i, 0)
-        ri = np.where(m, ri * remap(rev[rows, ii]) / remap(fwd[rows, ii]), ri)
-        prev_delta = np.where(ii > 0, delta[rows, np.maximum(ii - 1, 0)],
-                              False if delta_light is None else delta_light)  # fmt: skip
-        total += np.where(m & ~delta[rows, ii] & ~prev_delta, ri, 0.0)
-    return total
+    pos = np.arange(K)
+    inside = pos[None, :] < count[:, None]
+    ratio = np.where(rev != 0, rev, 1.0) / np.where(fwd != 0, fwd, 1.0)
+    ratio = np.where(inside, ratio, 1.0)
+    ri = np.cumprod(ratio[:, ::-1], axis=1)[:, ::-1]  # ri[:, i] = prod_{j >= i} ratio[:, j]
+    prev_delta = np.empty_like(delta)
+    prev_delta[:, 1:] = delta[:, :-1]
+    prev_delta[:, 0] = True if delta_light is None else delta_light
+    counts_term = inside & ~delta & ~prev_delta
+    if delta_light is None:
+        counts_term[:, 0] = False
+    return np.where(counts_term, ri, 0.0).sum(axis=1)

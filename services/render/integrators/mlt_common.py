@@ -36,8 +36,12 @@ LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 Contribution = Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray, int]]
 
 
+# mlt (path-space MLT) shares mmlt's bootstrap: one (s, t) sample per path length.
+_MULTIPLEXED = ("mmlt", "mlt")
+
+
 def _integrator(name: str) -> tuple[Contribution, Callable[[int], int]]:
-    if name == "mmlt":
+    if name in _MULTIPLEXED:
         return mmlt.contribution, mmlt.dims
     if name == "pssmlt":
         return pssmlt.contribution, pssmlt.dims
@@ -46,7 +50,7 @@ def _integrator(name: str) -> tuple[Contribution, Callable[[int], int]]:
 
 def _depth_of(s: Any, index: np.ndarray, max_depth: int) -> np.ndarray | None:
     """mmlt: bootstrap sample i explores paths of 1 + i % max_depth edges."""
-    return 1 + index % max_depth if s.integrator == "mmlt" else None
+    return 1 + index % max_depth if s.integrator in _MULTIPLEXED else None
 
 
 def plan(scene: Any, s: Any) -> Any:
@@ -91,13 +95,13 @@ def primary_samples(seed: int, index: np.ndarray, D: int, strata: int = 1,
 
 
 def _stratified_columns(s: Any, M: int) -> tuple[int, ...]:
-    if s.integrator == "mmlt":
+    if s.integrator in _MULTIPLEXED:
         return (0, 1, camera_dims(M) + light_dims(M))
     return (0, 1)
 
 
 def bootstrap_samples(s: Any, index: np.ndarray, D: int, M: int) -> np.ndarray:
-    strata = M if s.integrator == "mmlt" else 1
+    strata = M if s.integrator in _MULTIPLEXED else 1
     return primary_samples(s.seed, index, D, strata, _stratified_columns(s, M))
 
 
@@ -115,7 +119,7 @@ def run_bootstrap(ctx: SceneContext, s: Any, start: int, stop: int) -> Any:
         b1 = min(b0 + BOOTSTRAP_BLOCK, stop)
         index = np.arange(b0, b1, dtype=np.int64)
         X = bootstrap_samples(s, index, D, M)
-        if s.integrator == "mmlt":
+        if s.integrator in _MULTIPLEXED:
             depth = _depth_of(s, index, M)
             I, I_all = mmlt.bootstrap_contribution(ctx, X, depth, M)
             I_all = np.where(depth == 1, 0.0, I_all)
@@ -194,7 +198,7 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
 def _bucket(s: Any, index: np.ndarray, M: int) -> np.ndarray:
     """Which partial sum of b a sample feeds: its path length for mmlt, else 0.
     Bucket 1 (one-edge paths) is the direct-emission grid's, so it stays empty."""
-    if s.integrator != "mmlt":
+    if s.integrator not in _MULTIPLEXED:
         return np.zeros(index.size, np.int64)
     return 1 + index % M
 
@@ -205,23 +209,12 @@ def normalization_b(direct: float, b_sum: np.ndarray, b_n: np.ndarray) -> float:
     return float(direct + np.sum(b_sum[used] / b_n[used]))
 
 
-def final_b(norm: Any, counts: dict[str, float]) -> float:
-    """b pooled over the bootstrap and every large step the chains took.
-
-    A large step proposes a fresh uniform primary sample, so its contribution is
-    one more unbiased sample of b; a render has many times more of those than
-    the bootstrap had, and the pooled mean is still unbiased.
-    """
-    b_sum = np.asarray(norm.b_sum, dtype=np.float64).copy()
-    b_n = np.asarray(norm.b_n, dtype=np.float64).copy()
-    for d in range(b_sum.size):
-        b_sum[d] += counts.get(f"b_sum_{d}", 0.0)
-        b_n[d] += counts.get(f"b_n_{d}", 0.0)
-    return normalization_b(float(norm.direct), b_sum, b_n)
-
-
 def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any) -> tuple[np.ndarray, dict[str, float]]:
     """Run chains [unit * CHAINS_PER_UNIT, ...) for all their mutations."""
+    if s.integrator == "mlt":
+        from . import mlt
+
+        return mlt.run_unit(ctx, s, unit, norm)
     contrib, dims = _integrator(s.integrator)
     w, h, M = s.resolved(ctx.scene)
     chains = np.arange(unit * CHAINS_PER_UNIT, min((unit + 1) * CHAINS_PER_UNIT, s.chains))
@@ -270,7 +263,6 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             w_x = np.where(I_x > 0, (1 - a) / np.where(I_x > 0, I_x, 1.0), 0.0)
         splat(film, pix_y, C_y, w_y)
         splat(film, pix_x, C_x, w_x)
-        _pool_large_steps(counts, ctx, s, large, I_y, C_y, depth)
         acc = u_acc < a
         X = np.where(acc[:, None], Y, X)
         pix_x = np.where(acc[:, None], pix_y, pix_x)
@@ -282,26 +274,6 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
         counts["large_accepted"] += float(np.count_nonzero(acc & large))
         counts["vertices"] += verts
     return counts
-
-
-def _pool_large_steps(counts: dict[str, float], ctx: SceneContext, s: Any, large: np.ndarray,
-                      I_y: np.ndarray, C_y: np.ndarray, depth: np.ndarray) -> None:  # fmt: skip
-    """Add the large steps' contributions to b's partial sums (see final_b)."""
-    if s.integrator == "mmlt":
-        keep = large & (depth > 1)  # one-edge paths: the direct-emission grid's
-        est, bucket = I_y[keep], depth[keep]
-    else:
-        direct = C_y[:, 0] @ LUMINANCE if ctx.lights.has_area else 0.0
-        keep = large
-        est = (I_y - direct)[keep]
-        bucket = np.zeros(est.size, np.int64)
-    if est.size == 0:
-        return
-    sums = np.bincount(bucket, weights=est)
-    ns = np.bincount(bucket)
-    for d in np.nonzero(ns)[0]:
-        counts[f"b_sum_{d}"] = counts.get(f"b_sum_{d}", 0.0) + float(sums[d])
-        counts[f"b_n_{d}"] = counts.get(f"b_n_{d}", 0.0) + float(ns[d])
 
 
 def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float]:
@@ -322,11 +294,20 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
     film = Film(*s.resolved(ctx.scene)[:2])
     # Time a few mutations after the (one-off) evaluation of the start states.
     chain_depth = depth if depth is not None else start * 0
+
+    def chains_for(k: int) -> None:
+        if s.integrator == "mlt":
+            from . import mlt
+
+            mlt.run_chains(ctx, s, np.arange(n), start, k, film, M)
+        else:
+            run_chains(ctx, s, np.arange(n), start, chain_depth, k, film, contrib, dims(M), M)
+
     t1 = time.perf_counter()
-    run_chains(ctx, s, np.arange(n), start, chain_depth, 1, film, contrib, dims(M), M)
+    chains_for(1)
     t_one = time.perf_counter() - t1
     k = int(np.clip(seconds * 0.5 / max(t_one / 2, 1e-9), 2, 50))
     t2 = time.perf_counter()
-    run_chains(ctx, s, np.arange(n), start, chain_depth, k, film, contrib, dims(M), M)
+    chains_for(k)
     rate = (k - 1) * n / max(time.perf_counter() - t2 - t_one / 2, 1e-9)
     return rate, boot_rate
