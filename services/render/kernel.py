@@ -161,7 +161,20 @@ def _samples_per_unit(total: int) -> int:
     return min(per, MAX_SAMPLES_PER_UNIT)
 
 
+class UnsupportedError(ValueError):
+    """The scene uses a feature the chosen integrator does not support."""
+
+
+def check_supported(scene: CompiledScene, s: RenderSettings) -> None:
+    if s.integrator != "pt" and scene.has_environment:
+        raise UnsupportedError(
+            f"--integrator {s.integrator} does not support constant environment lights yet; "
+            "render this scene with --integrator pt"
+        )
+
+
 def plan(scene: CompiledScene, s: RenderSettings) -> Plan:
+    check_supported(scene, s)
     w, h, _ = s.resolved(scene)
     if s.integrator in ("pt", "bdpt"):
         total = s.spp * w * h
@@ -281,6 +294,10 @@ def assemble(
     }
     if norm is not None:
         meta["b"] = norm.b
+    if s.integrator != "pt":
+        from .integrators.bdpt import skip_report
+
+        meta["skipped"] = skip_report(context(scene, s))
     return img.astype(np.float32), meta
 
 

@@ -24,6 +24,18 @@ def strategies(max_depth: int) -> list[tuple[int, int]]:
             if (s, n - s) != (1, 1)]  # fmt: skip
 
 
+def skip_report(ctx: SceneContext) -> list[str]:
+    """What the bidirectional integrators never evaluate in this scene, and why."""
+    report = [f"{k}: {v}" for k, v in dead_strategies(ctx).items()]
+    report.append("t=0: the pinhole camera cannot be hit by a ray")
+    mt = ctx.scene.materials
+    if bool(np.any(mt.is_delta)):
+        report.append("connections at mirror/glass vertices: a delta BSDF cannot be connected to")
+    if ctx.lights.has_delta:
+        report.append("s=0 at point/spot lights: a delta light cannot be hit")
+    return report
+
+
 def dead_strategies(ctx: SceneContext) -> dict[str, str]:
     """Strategy families that cannot contribute in this scene, and why."""
     dead: dict[str, str] = {}
