@@ -1,0 +1,20 @@
+# mltfarm: one image for the api, scheduler, merger and workers (the command picks the role).
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends libgomp1 \
+ && rm -rf /var/lib/apt/lists/*
+WORKDIR /app
+COPY pyproject.toml README.md* ./
+COPY mltfarm ./mltfarm
+COPY services ./services
+COPY worker ./worker
+COPY api ./api
+COPY examples ./examples
+RUN pip install .
+RUN useradd --create-home --uid 10001 farm && mkdir -p /data && chown farm /data
+USER farm
+ENV MLTFARM_STORAGE_DIR=/data
+ENTRYPOINT ["mltfarm"]
+CMD ["--help"]

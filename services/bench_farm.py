@@ -1,0 +1,335 @@
+"""Farm benchmarks (loopback only, bounded): overhead, scaling, merge load, API load.
+
+    python -m mltfarm.services.bench_farm all          # everything, prints JSON at the end
+    python -m mltfarm.services.bench_farm merge --results 2000
+    python -m mltfarm.services.bench_farm api --clients 100 --seconds 30
+    python -m mltfarm.services.bench_farm overhead --spp 96 --width 400 --height 250
+    python -m mltfarm.services.bench_farm scaling --spp 48 --width 400 --height 250
+
+Each benchmark starts its own private redis-server on a free loopback port and its own
+processes, and removes its temporary files at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import random
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+TOKEN = "bench-token"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Procs:
+    """A private redis-server plus farm components as subprocesses."""
+
+    def __init__(self, tmp: Path, **env: str) -> None:
+        import redis
+
+        self.tmp = tmp
+        self.port = _free_port()
+        exe = shutil.which("redis-server")
+        if exe is None:
+            raise SystemExit("redis-server is not installed")
+        self.redis = subprocess.Popen(
+            [exe, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
+             "--dir", str(tmp)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+        r = redis.Redis.from_url(self.url)
+        for _ in range(200):
+            try:
+                r.ping()
+                break
+            except redis.RedisError:
+                time.sleep(0.05)
+        self.env = {**os.environ, "MLTFARM_REDIS_URL": self.url,
+                    "MLTFARM_STORAGE_DIR": str(tmp / "results"), "MLTFARM_API_TOKEN": TOKEN,
+                    "MLTFARM_LOG_LEVEL": "WARNING", **env}  # fmt: skip
+        self.procs: list[subprocess.Popen] = []
+        self.api_port = 0
+
+    def start(self, *args: str) -> subprocess.Popen:
+        p = subprocess.Popen([sys.executable, "-m", "mltfarm.cli", *args], env=self.env,
+                             start_new_session=True)  # fmt: skip
+        self.procs.append(p)
+        return p
+
+    def api(self) -> str:
+        import httpx
+
+        self.api_port = _free_port()
+        self.start("api", "--port", str(self.api_port), "--log-level", "warning")
+        base = f"http://127.0.0.1:{self.api_port}"
+        for _ in range(600):
+            try:
+                if httpx.get(base + "/healthz", timeout=1).status_code == 200:
+                    return base
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        raise RuntimeError("the API did not start")
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+        self.redis.kill()
+        self.redis.wait()
+
+
+@contextmanager
+def farm(**env: str):
+    tmp = Path(tempfile.mkdtemp(prefix="mltfarm-bench-"))
+    p = Procs(tmp, **env)
+    try:
+        yield p
+    finally:
+        p.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _render_settings(a) -> dict:
+    return {"integrator": a.integrator, "spp": a.spp, "mpp": a.mpp, "width": a.width,
+            "height": a.height, "seed": 1}  # fmt: skip
+
+
+def _farm_render(a, workers: list[int]) -> float:
+    """Seconds from submit to done on a farm with workers of the given --procs."""
+    from mltfarm.api.client import FarmClient
+
+    with farm() as f:
+        api = f.api()
+        f.start("scheduler")
+        f.start("merger")
+        for n in workers:
+            f.start("worker", "--procs", str(n))
+        c = FarmClient(api, TOKEN)
+        time.sleep(3.0)  # let workers spawn their executor processes
+        t0 = time.perf_counter()
+        job = c.submit(a.scene, _render_settings(a))
+        done = c.wait(job["id"], poll=0.1)
+        dt = time.perf_counter() - t0
+        if done["state"] != "done":
+            raise RuntimeError(done)
+        return dt
+
+
+def bench_overhead(a) -> dict:
+    from mltfarm.services.jobs import RenderParams
+    from mltfarm.services.local import render_local
+
+    tmp = Path(tempfile.mkdtemp(prefix="mltfarm-bench-"))
+    try:
+        r = render_local(a.scene, RenderParams(**_render_settings(a)), tmp / "local.exr",
+                         workers=2)  # fmt: skip
+        local = r.wall_seconds
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    farm_s = _farm_render(a, [2])
+    return {"local_seconds": local, "farm_seconds": farm_s,
+            "overhead": farm_s / local - 1.0, "target": "<= 0.05"}  # fmt: skip
+
+
+def bench_scaling(a) -> dict:
+    t1 = _farm_render(a, [1])
+    t2 = _farm_render(a, [1, 1])
+    return {"one_worker_seconds": t1, "two_workers_seconds": t2,
+            "efficiency": t1 / (2 * t2), "target": ">= 0.90"}  # fmt: skip
+
+
+def _vm_hwm(pid: int) -> int:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def bench_merge(a) -> dict:
+    """Synthetic unit results through Redis to one merger process."""
+    import numpy as np
+    from mltfarm.services.jobs import JobState, RenderParams, make_job
+    from mltfarm.services.queue.base import ClaimedTask, QueueConfig
+    from mltfarm.services.queue.redis_streams import RedisBackend
+    from mltfarm.services.render import imageio, kernel
+    from mltfarm.services.storage import Storage, encode_result
+
+    n, w, h = a.results, a.width, a.height
+    with farm(MLTFARM_CHECKPOINT_INTERVAL_SECONDS="1", MLTFARM_PREVIEW_INTERVAL_SECONDS="2") as f:
+        st = Storage(f.tmp / "results")
+        b = RedisBackend(f.url, config=QueueConfig(lease_ms=60_000))
+        scene = kernel.load_job_scene("cornell")
+        params = RenderParams(spp=1, width=w, height=h)
+        s = kernel.RenderSettings.from_dict(params.to_settings_dict())
+        st.save_scene(scene)
+        plan = kernel.Plan([], n, [1.0] * n)
+        job, rec = make_job(scene, s, plan, params, 5, "merge-bench")
+        b.create_job(job, rec)
+        b.transition(job.id, (JobState.QUEUED,), JobState.RENDERING, {"started_at": time.time()})
+        b.enqueue(job.id, "u", list(range(n)), [1.0] * n)
+        rng = np.random.default_rng(0)
+        films = [rng.random((h, w, 3)) for _ in range(8)]
+        blobs = [encode_result(kernel.UnitResult(film=fl, counts={"samples": 1.0})) for fl in films]
+        blob_files = []
+        for k, data in enumerate(blobs):
+            blob_files.append(st.path(st.write_bytes(f"bench/blob{k}.bin", data)))
+        merger = f.start("merger")
+        time.sleep(2.0)
+        claimed: list[ClaimedTask] = []
+        while isinstance(t := b.claim("bench", "bench/0", False), ClaimedTask):
+            claimed.append(t)
+        by_index = {t.index: t for t in claimed}
+        order = list(range(n))
+        for i in range(0, n, 32):  # out of order within windows, as parallel workers finish
+            win = order[i : i + 32]
+            random.Random(i).shuffle(win)
+            order[i : i + 32] = win
+        units_dir = st.path(f"jobs/{job.id}/units")
+        peak = 0
+        t0 = time.perf_counter()
+        for k, i in enumerate(order):
+            while units_dir.exists() and len(os.listdir(units_dir)) > a.backlog:
+                peak = max(peak, _vm_hwm(merger.pid))
+                time.sleep(0.01)
+            t = by_index[i]
+            rel = st.task_result_rel(job.id, t.tid, t.attempt)
+            dst = st.path(rel)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.link(blob_files[i % 8], dst)  # what a worker writes, without the disk traffic
+            b.complete(t, rel, {"samples": 1.0}, 0.01)
+            if k % 50 == 0:
+                peak = max(peak, _vm_hwm(merger.pid))
+        produced = time.perf_counter() - t0
+        b.transition(job.id, (JobState.RENDERING,), JobState.MERGING)
+        while (j := b.get_job(job.id)).state not in ("done", "failed"):
+            peak = max(peak, _vm_hwm(merger.pid))
+            time.sleep(0.05)
+        wall = time.perf_counter() - t0
+        peak = max(peak, _vm_hwm(merger.pid))
+        img, meta = imageio.read_exr(st.path(j.result_exr))
+        total = None
+        for i in range(n):
+            r = kernel.UnitResult(film=films[i % 8], counts={"samples": 1.0})
+            total = kernel.merge_films([r]) if total is None else total
+            if i:
+                total.film += r.film
+                total.counts["samples"] += 1.0
+        expect, _ = kernel.assemble(scene, s, total, None, n)
+        m = b.metrics()["counters"]
+        exact = bool(np.array_equal(img.view(np.uint32), expect.view(np.uint32)))
+        return {
+            "results": n, "resolution": f"{w}x{h}", "wall_seconds": wall,
+            "producer_seconds": produced, "results_per_second_wall": n / wall,
+            "results_per_second_busy": m.get("merged_results", 0) / max(m.get("merge_seconds",
+                                                                              0), 1e-9),
+            "merger_peak_rss_mb": peak / 2**20, "samples_in_exr": meta.get("samples"),
+            "bitwise_equal_to_canonical_sum": exact,
+            "lost": 0 if exact and meta.get("samples") == n else "see samples_in_exr",
+            "duplicated": 0 if exact and meta.get("samples") == n else "see samples_in_exr",
+            "target": ">= 100 results/s, 0 lost, 0 duplicated",
+        }  # fmt: skip
+
+
+async def _api_load(base: str, ids: list[str], clients: int, seconds: float) -> dict:
+    import httpx
+
+    lat: list[float] = []
+    codes: dict[int, int] = {}
+    errors = 0
+    stop = time.perf_counter() + seconds
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    async with httpx.AsyncClient(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"},
+                                 limits=limits, timeout=30) as http:  # fmt: skip
+
+        async def client(k: int) -> None:
+            nonlocal errors
+            rnd = random.Random(k)
+            while time.perf_counter() < stop:
+                t = time.perf_counter()
+                try:
+                    r = await http.get(f"/v1/jobs/{rnd.choice(ids)}")
+                    codes[r.status_code] = codes.get(r.status_code, 0) + 1
+                    lat.append(time.perf_counter() - t)
+                except httpx.HTTPError:
+                    errors += 1
+
+        await asyncio.gather(*(client(k) for k in range(clients)))
+    lat.sort()
+    q = statistics.quantiles(lat, n=100) if len(lat) > 100 else [float("nan")] * 99
+    return {"requests": len(lat), "requests_per_second": len(lat) / seconds,
+            "p50_ms": 1e3 * q[49], "p99_ms": 1e3 * q[98], "status_codes": codes,
+            "http_5xx": sum(v for c, v in codes.items() if c >= 500),
+            "transport_errors": errors}  # fmt: skip
+
+
+def bench_api(a) -> dict:
+    from mltfarm.api.client import FarmClient
+
+    with farm() as f:
+        base = f.api()
+        c = FarmClient(base, TOKEN)
+        ids = [c.submit("cornell", {"spp": 1, "width": 32, "height": 24})["id"]
+               for _ in range(20)]  # fmt: skip
+        out = asyncio.run(_api_load(base, ids, a.clients, a.seconds))
+        out.update(clients=a.clients, seconds=a.seconds, target="p99 bounded, no 5xx")
+        return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench_farm", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap.add_argument("which", choices=["overhead", "scaling", "merge", "api", "all"])
+    ap.add_argument("--scene", default="cornell")
+    ap.add_argument("--integrator", default="pt")
+    ap.add_argument("--spp", type=int, default=96)
+    ap.add_argument("--mpp", type=float, default=16.0)
+    ap.add_argument("--width", type=int, default=None)
+    ap.add_argument("--height", type=int, default=None)
+    ap.add_argument("--results", type=int, default=2000)
+    ap.add_argument("--backlog", type=int, default=256, help="max unit files waiting (merge)")
+    ap.add_argument("--clients", type=int, default=100)
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--json", help="also write the results here")
+    a = ap.parse_args(argv)
+    out: dict[str, dict] = {}
+    for name, fn in (("merge", bench_merge), ("api", bench_api), ("overhead", bench_overhead),
+                     ("scaling", bench_scaling)):  # fmt: skip
+        if a.which in (name, "all"):
+            if name == "merge":
+                a.width, a.height = a.width or 800, a.height or 500
+            elif a.width is None:
+                a.width, a.height = 400, 250
+            out[name] = fn(a)
+            print(name, json.dumps(out[name], indent=2), flush=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,268 @@
+"""The job model, its state machine, render parameters with their limits, and progress.
+
+A job moves ``queued -> bootstrapping -> rendering -> merging -> done`` (pt/bdpt skip
+bootstrapping); any non-terminal state can go to ``failed`` or ``canceled``. Tasks are
+``b<i>`` (bootstrap range i), ``n0`` (normalization: b and chain starts from all ranges)
+and ``u<i>`` (render unit i, a batch of chains or samples).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import secrets
+import time
+from dataclasses import asdict, dataclass, field
+from enum import StrEnum
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .redis_keys import DEFAULT_PRIORITY, PRIORITIES
+from .settings import FarmSettings
+
+MLT_INTEGRATORS = ("pssmlt", "mmlt", "mlt")
+INTEGRATORS = ("pt", "bdpt", *MLT_INTEGRATORS)
+
+
+class JobState(StrEnum):
+    QUEUED = "queued"
+    BOOTSTRAPPING = "bootstrapping"
+    RENDERING = "rendering"
+    MERGING = "merging"
+    DONE = "done"
+    FAILED = "failed"
+    CANCELED = "canceled"
+
+
+TERMINAL = frozenset({JobState.DONE, JobState.FAILED, JobState.CANCELED})
+ACTIVE = frozenset(JobState) - TERMINAL
+TRANSITIONS: dict[JobState, frozenset[JobState]] = {
+    JobState.QUEUED: frozenset({JobState.BOOTSTRAPPING, JobState.RENDERING}),
+    JobState.BOOTSTRAPPING: frozenset({JobState.RENDERING}),
+    JobState.RENDERING: frozenset({JobState.MERGING}),
+    JobState.MERGING: frozenset({JobState.DONE, JobState.RENDERING}),
+    JobState.DONE: frozenset(),
+    JobState.FAILED: frozenset(),
+    JobState.CANCELED: frozenset(),
+}
+for _s in ACTIVE:
+    TRANSITIONS[_s] = TRANSITIONS[_s] | {JobState.FAILED, JobState.CANCELED}
+
+
+def can_transition(a: str, b: str) -> bool:
+    return JobState(b) in TRANSITIONS[JobState(a)]
+
+
+def task_id(kind: str, index: int) -> str:
+    return f"{kind}{int(index)}"
+
+
+def parse_task_id(tid: str) -> tuple[str, int]:
+    return tid[0], int(tid[1:])
+
+
+class RenderParams(BaseModel):
+    """Render settings as users give them (API body, CLI flags); hard bounds only.
+
+    The farm's configurable limits (resolution, mutation count, ...) are checked by
+    :func:`check_limits` once the scene's own resolution is known.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    integrator: Literal["pt", "bdpt", "pssmlt", "mmlt", "mlt"] = "pt"
+    spp: int = Field(16, ge=1, le=1 << 24, description="pt/bdpt samples per pixel")
+    mpp: float = Field(16.0, gt=0, le=1e7, description="MLT mutations per pixel")
+    chains: int = Field(256, ge=1, le=1 << 24, description="MLT chains")
+    bootstrap: int = Field(100_000, ge=1, le=1 << 30, description="MLT bootstrap samples")
+    p_large: float = Field(0.3, ge=0.0, le=1.0)
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    max_depth: int | None = Field(None, ge=1, le=64)
+    width: int | None = Field(None, ge=1, le=65536)
+    height: int | None = Field(None, ge=1, le=65536)
+    time_budget: float | None = Field(None, gt=0, description="seconds; None = full plan")
+
+    def to_settings_dict(self) -> dict[str, Any]:
+        return self.model_dump()
+
+
+class LimitError(ValueError):
+    """Input over a configured limit (answered 422 by the API)."""
+
+
+def check_limits(p: RenderParams, scene_w: int, scene_h: int, fs: FarmSettings) -> None:
+    if (p.width is None) != (p.height is None):
+        raise LimitError("give both width and height, or neither")
+    w, h = (p.width or scene_w), (p.height or scene_h)
+    if w > fs.max_width or h > fs.max_height or w * h > fs.max_pixels:
+        raise LimitError(
+            f"resolution {w}x{h} is over the limit ({fs.max_width}x{fs.max_height},"
+            f" {fs.max_pixels} pixels)"
+        )
+    if p.integrator in MLT_INTEGRATORS:
+        if p.mpp > fs.max_mpp or p.mpp * w * h > fs.max_mutations:
+            raise LimitError(
+                f"{p.mpp:g} mutations per pixel at {w}x{h} = {p.mpp * w * h:.3g} mutations is"
+                f" over the limit ({fs.max_mpp:g} per pixel, {fs.max_mutations:.3g} in all)"
+            )
+        if p.chains > fs.max_chains:
+            raise LimitError(f"{p.chains} chains is over the limit ({fs.max_chains})")
+        if p.bootstrap > fs.max_bootstrap:
+            raise LimitError(f"bootstrap {p.bootstrap} is over the limit ({fs.max_bootstrap})")
+    elif p.spp > fs.max_spp or p.spp * w * h > fs.max_samples:
+        raise LimitError(
+            f"{p.spp} samples per pixel at {w}x{h} is over the limit ({fs.max_spp} spp,"
+            f" {fs.max_samples:.3g} samples in all)"
+        )
+    if p.time_budget is not None and p.time_budget > fs.max_time_budget:
+        raise LimitError(f"time budget {p.time_budget:g} s is over {fs.max_time_budget:g} s")
+
+
+def new_job_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S-") + secrets.token_hex(4)
+
+
+@dataclass
+class Job:
+    id: str
+    state: str = JobState.QUEUED
+    priority: int = DEFAULT_PRIORITY
+    settings: dict[str, Any] = field(default_factory=dict)
+    scene_hash: str = ""
+    scene_name: str = ""
+    n_bootstrap: int = 0
+    bootstrap_ranges: list[list[int]] = field(default_factory=list)
+    n_units: int = 0
+    cost_total: float = 0.0
+    cost_done: float = 0.0
+    bootstrap_done: int = 0
+    units_done: int = 0
+    units_dropped: int = 0
+    running: int = 0
+    norm: str = ""
+    b: float | None = None
+    created_at: float = 0.0
+    started_at: float | None = None
+    finished_at: float | None = None
+    deadline: float | None = None
+    error: str = ""
+    result_exr: str = ""
+    result_png: str = ""
+    preview_png: str = ""
+    width: int = 0
+    height: int = 0
+    counts: dict[str, float] = field(default_factory=dict)
+
+    _JSON = ("settings", "bootstrap_ranges")
+    _INT = (
+        "priority",
+        "n_bootstrap",
+        "n_units",
+        "bootstrap_done",
+        "units_done",
+        "units_dropped",
+        "running",
+        "width",
+        "height",
+    )
+    _FLOAT = ("cost_total", "cost_done", "created_at")
+    _OPT_FLOAT = ("b", "started_at", "finished_at", "deadline")
+
+    def to_fields(self) -> dict[str, str]:
+        d = asdict(self)
+        out: dict[str, str] = {}
+        for k, v in d.items():
+            if k == "counts":
+                out.update({f"c:{n}": repr(float(x)) for n, x in v.items()})
+            elif k in self._JSON:
+                out[k] = json.dumps(v)
+            elif v is None:
+                continue
+            else:
+                out[k] = str(v) if not isinstance(v, float) else repr(v)
+        return out
+
+    @classmethod
+    def from_fields(cls, f: dict[str, str]) -> Job:
+        kw: dict[str, Any] = {"counts": {}}
+        names = {fl for fl in cls.__dataclass_fields__}
+        for k, v in f.items():
+            if k.startswith("c:"):
+                kw["counts"][k[2:]] = float(v)
+            elif k not in names:
+                continue
+            elif k in cls._JSON:
+                kw[k] = json.loads(v)
+            elif k in cls._INT:
+                kw[k] = int(float(v))
+            elif k in cls._FLOAT or k in cls._OPT_FLOAT:
+                kw[k] = float(v) if v not in ("", "None") else None
+            else:
+                kw[k] = v
+        return cls(**kw)
+
+    @property
+    def is_mlt(self) -> bool:
+        return self.n_bootstrap > 0
+
+    @property
+    def terminal(self) -> bool:
+        return self.state in TERMINAL
+
+    def progress(self, now: float | None = None) -> dict[str, Any]:
+        """Tasks and mutations (or samples) done out of total, and an ETA in seconds."""
+        now = time.time() if now is None else now
+        n_tasks = self.n_bootstrap + (1 if self.is_mlt else 0) + self.n_units
+        done = self.bootstrap_done + (1 if self.norm else 0) + self.units_done
+        w, h = self.width, self.height
+        s = self.settings
+        if s.get("integrator") in MLT_INTEGRATORS:
+            unit_name, total = "mutations", float(s.get("mpp", 0)) * w * h
+        else:
+            unit_name, total = "samples", float(s.get("spp", 0)) * w * h
+        eta: float | None = None
+        if self.state == JobState.DONE or self.terminal:
+            eta = 0.0 if self.state == JobState.DONE else None
+        elif self.started_at and self.cost_done > 0 and self.cost_total > 0:
+            elapsed = now - self.started_at
+            eta = max(0.0, elapsed * (self.cost_total - self.cost_done) / self.cost_done)
+            if self.deadline:
+                eta = min(eta, max(0.0, self.deadline - now))
+        elif self.deadline:
+            eta = max(0.0, self.deadline - now)
+        return {
+            "tasks_done": done,
+            "tasks_total": n_tasks,
+            "units_done": self.units_done,
+            "units_total": self.n_units,
+            "work_unit": unit_name,
+            "work_done": float(self.counts.get(unit_name, 0.0)),
+            "work_total": total,
+            "eta_seconds": None if eta is None or not math.isfinite(eta) else round(eta, 1),
+        }
+
+
+def make_job(scene, s, plan, params: RenderParams, priority: int, name: str) -> tuple[Job, dict]:
+    """A fresh job plus its plan record from a compiled scene, kernel settings and plan."""
+    if not 0 <= priority < PRIORITIES:
+        raise LimitError(f"priority must be in 0..{PRIORITIES - 1}")
+    ranges = [[int(a), int(b)] for a, b in plan.bootstrap_ranges]
+    costs = [float(c) for c in plan.unit_cost] or [1.0] * int(plan.n_units)
+    w = int(s.width or scene.width)
+    h = int(s.height or scene.height)
+    job = Job(
+        id=new_job_id(),
+        priority=priority,
+        settings=s.to_dict(),
+        scene_hash=scene.content_hash,
+        scene_name=name,
+        n_bootstrap=len(ranges),
+        bootstrap_ranges=ranges,
+        n_units=int(plan.n_units),
+        cost_total=float(sum(costs)),
+        created_at=time.time(),
+        width=w,
+        height=h,
+    )
+    return job, {"bootstrap_ranges": ranges, "n_units": int(plan.n_units), "unit_cost": costs}

@@ -1,0 +1,121 @@
+"""The embedded local farm behind ``mltfarm render``: an in-process queue and state store,
+the same scheduler, worker and merger code as the Redis farm, and one executor process per
+core. The EXR it writes is bitwise identical to what the farm produces for the same job."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .jobs import Job, JobState, RenderParams, check_limits, make_job
+from .merger import Merger
+from .queue.base import QueueConfig
+from .queue.memory import MemoryBackend
+from .scheduler import Scheduler
+from .settings import FarmSettings, load_kernel
+from .storage import Storage
+
+
+@dataclass
+class LocalResult:
+    job: Job
+    exr: Path
+    png: Path
+    wall_seconds: float
+    counts: dict[str, float] = field(default_factory=dict)
+
+
+def prepare(kernel, source: str | Path, params: RenderParams, fs: FarmSettings):
+    """Load the scene, check limits, and build kernel settings and the plan."""
+    scene = kernel.load_job_scene(source)
+    check_limits(params, scene.width, scene.height, fs)
+    s = kernel.RenderSettings.from_dict(params.to_settings_dict())
+    return scene, s, kernel.plan(scene, s)
+
+
+def scene_label(source: str | Path) -> str:
+    p = Path(str(source))
+    return p.stem if p.suffix else str(source)
+
+
+def render_local(
+    source: str | Path,
+    params: RenderParams,
+    out: str | Path,
+    workers: int | None = None,
+    settings: FarmSettings | None = None,
+    on_progress: Callable[[Job], None] | None = None,
+    poll: float = 0.2,
+) -> LocalResult:
+    fs = settings or FarmSettings()
+    kernel = load_kernel(fs.kernel_module)
+    t0 = time.perf_counter()
+    scene, s, plan = prepare(kernel, source, params, fs)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".mltfarm-", dir=out.parent))
+    fs = fs.model_copy(update={"storage_dir": tmp, "preview_interval_seconds": 1e9})
+    backend = MemoryBackend(QueueConfig.from_settings(fs))
+    stop = threading.Event()
+    from mltfarm.worker.agent import WorkerAgent  # local farm = same worker code, in-process
+
+    agent = WorkerAgent(backend, fs, procs=workers or os.cpu_count() or 1, worker_id="local")
+    threads: list[threading.Thread] = []
+    try:
+        storage = Storage(tmp)
+        storage.save_scene(scene)
+        job, plan_rec = make_job(scene, s, plan, params, 5, scene_label(source))
+        backend.create_job(job, plan_rec)
+        sched = Scheduler(backend, fs)
+        merger = Merger(backend, fs, kernel)
+        for target in (sched.run, merger.run):
+            th = threading.Thread(target=target, args=(stop,), daemon=True)
+            th.start()
+            threads.append(th)
+        agent.start()
+        while True:
+            j = backend.get_job(job.id)
+            assert j is not None
+            if on_progress:
+                on_progress(j)
+            if j.terminal:
+                break
+            if not agent.alive():
+                raise RuntimeError("every local worker process died; see the log above")
+            time.sleep(poll)
+        if j.state != JobState.DONE:
+            raise RuntimeError(j.error or f"job {j.state}")
+        exr = out.with_suffix(".exr")
+        png = out.with_suffix(".png")
+        shutil.move(str(storage.path(j.result_exr)), exr)
+        shutil.move(str(storage.path(j.result_png)), png)
+        return LocalResult(j, exr, png, time.perf_counter() - t0, dict(j.counts))
+    finally:
+        agent.hard_stop()
+        stop.set()
+        agent.join(10)
+        for th in threads:
+            th.join(5)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def summary_line(r: LocalResult) -> str:
+    c, wall = r.counts, max(r.wall_seconds, 1e-9)
+    if r.job.settings.get("integrator") in ("pssmlt", "mmlt", "mlt"):
+        work = f"{c.get('mutations', 0) / wall / 1e6:.3g} M mutations/s"
+    else:
+        work = f"{c.get('samples', 0) / wall / 1e6:.3g} M samples/s"
+    rays = f"{c.get('rays', 0) / wall / 1e6:.3g} M rays/s"
+    secs = c.get("seconds", 0.0)
+    embree = f"{100 * c.get('embree_seconds', 0.0) / secs:.0f}% in Embree" if secs > 0 else "n/a"
+    return f"{r.wall_seconds:.1f} s, {work}, {rays}, {embree} -> {r.exr}"
+
+
+__all__ = ["render_local", "prepare", "summary_line", "LocalResult", "scene_label", "Any"]

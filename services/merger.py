@@ -1,0 +1,346 @@
+"""The merger: adds every accepted unit result exactly once, keeps a progressive preview and
+writes the final EXR and PNG.
+
+Exactly once, and bitwise reproducible:
+
+* The state store accepts one attempt per unit (fencing), and records the result's path.
+  The merger dedups events by unit index, so a replayed event changes nothing.
+* The final image is a left fold over units in canonical order ``0..n-1`` (``acc += u_i``,
+  bitwise what ``merge_films(units)`` gives), whatever order results arrived in. Units that
+  arrive early wait on disk (or in a bounded cache) until their turn; the running prefix sum
+  is checkpointed to the result store, and only then are the folded unit files deleted.
+* A restarted merger loads the checkpoint (units ``0..k-1``), re-reads the accepted units
+  ``>= k`` from the store and carries on; nothing is lost or counted twice.
+
+The preview is the prefix plus the early units held in memory (any order does for it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import secrets
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from .jobs import JobState
+from .queue.base import TRANSIENT, Backend
+from .settings import FarmSettings, load_kernel
+from .storage import Storage, decode_result, encode_result
+
+log = logging.getLogger("mltfarm.merger")
+_HDR = struct.Struct("<8sQ")
+_MAGIC = b"MLTFMRG1"
+
+
+@dataclass
+class JobMerge:
+    job_id: str
+    scene: Any
+    settings: Any
+    norm: Any
+    n_units: int
+    prefix_k: int = 0
+    prefix: Any = None
+    seen: set[int] = field(default_factory=set)
+    cache: dict[int, Any] = field(default_factory=dict)
+    cache_bytes: int = 0
+    dirty: bool = False
+    ckpt_k: int = 0
+    last_preview: float = 0.0
+    last_ckpt: float = 0.0
+
+
+class Merger:
+    def __init__(self, backend: Backend, settings: FarmSettings, kernel=None) -> None:
+        self.backend = backend
+        self.settings = settings
+        self.kernel = kernel or load_kernel(settings.kernel_module)
+        self.storage = Storage(settings.storage_dir)
+        self.jobs: dict[str, JobMerge] = {}
+        self._scenes: dict[str, Any] = {}
+        # a stable consumer name: a restarted merger re-reads its own unacknowledged events
+        self.consumer = f"merger-{socket.gethostname()}"
+        self.owner = f"{self.consumer}-{os.getpid()}-{secrets.token_hex(3)}"
+        self.merged = 0
+        self.merge_seconds = 0.0
+        self.duplicates = 0
+        self._flushed = (0, 0.0)
+
+    # -- loading ----------------------------------------------------------------------------------
+    def _scene(self, h: str):
+        if h not in self._scenes:
+            if len(self._scenes) >= 4:
+                self._scenes.pop(next(iter(self._scenes)))
+            self._scenes[h] = self.storage.load_scene(h)
+        return self._scenes[h]
+
+    def _load(self, js: JobMerge, idx: int, path: str | None = None):
+        if idx in js.cache:
+            r = js.cache.pop(idx)
+            js.cache_bytes -= r.film.nbytes
+            return r
+        tid = f"u{idx}"
+        path = path or self.backend.task_info(js.job_id, tid).get("result", "")
+        try:
+            return decode_result(self.kernel, self.storage.read_bytes(path))
+        except (OSError, ValueError) as e:
+            log.error("job %s: result of %s unreadable (%s); running it again", js.job_id, tid, e)
+            self.backend.requeue_done(js.job_id, tid, f"result file lost: {e}")
+            js.seen.discard(idx)
+            return None
+
+    def state(self, job_id: str) -> JobMerge | None:
+        js = self.jobs.get(job_id)
+        if js is not None:
+            return js
+        job = self.backend.get_job(job_id)
+        if job is None or job.terminal or job.state not in (JobState.RENDERING, JobState.MERGING):
+            return None
+        k = self.kernel
+        norm = None
+        if job.norm:
+            norm = k.Normalization.from_bytes(self.storage.read_bytes(job.norm))
+        js = JobMerge(
+            job_id,
+            self._scene(job.scene_hash),
+            k.RenderSettings.from_dict(job.settings),
+            norm,
+            job.n_units,
+        )
+        ck = self.storage.checkpoint_rel(job_id)
+        if self.storage.exists(ck):
+            data = self.storage.read_bytes(ck)
+            magic, kk = _HDR.unpack_from(data)
+            if magic == _MAGIC:
+                js.prefix_k = js.ckpt_k = int(kk)
+                js.prefix = self.fold(None, decode_result(k, data[_HDR.size :]))
+                js.seen = set(range(js.prefix_k))
+        self.jobs[job_id] = js
+        for i in self.backend.done_indices(job_id, "u"):
+            if i >= js.prefix_k:
+                self._add(js, i)
+        log.info(
+            "job %s: merge state ready (%d units folded, %d seen)",
+            job_id,
+            js.prefix_k,
+            len(js.seen),
+        )
+        return js
+
+    # -- merging ----------------------------------------------------------------------------------
+    def _add(self, js: JobMerge, idx: int, path: str | None = None) -> None:
+        if idx in js.seen:
+            self.duplicates += 1
+            return
+        t0 = time.perf_counter()
+        r = self._load(js, idx, path)
+        if r is None:
+            return
+        js.seen.add(idx)
+        if idx == js.prefix_k:
+            js.prefix = self.fold(js.prefix, r)
+            js.prefix_k += 1
+        elif js.cache_bytes + r.film.nbytes <= self.settings.merge_cache_bytes:
+            js.cache[idx] = r
+            js.cache_bytes += r.film.nbytes
+        self._advance(js)
+        js.dirty = True
+        self.merged += 1
+        self.merge_seconds += time.perf_counter() - t0
+
+    def fold(self, acc, r):
+        """``acc + r`` in place; from None it starts with ``merge_films([r])``.
+
+        For the kernel's ``merge_films`` (a left fold from zeros) this gives bitwise what
+        ``merge_films([r0, r1, ...])`` gives, at one pass over the film per result."""
+        if acc is None:
+            return self.kernel.merge_films([r])
+        acc.film += r.film
+        for k, v in r.counts.items():
+            acc.counts[k] = acc.counts.get(k, 0.0) + float(v)
+        return acc
+
+    def _advance(self, js: JobMerge) -> None:
+        while js.prefix_k in js.seen:
+            r = self._load(js, js.prefix_k)
+            if r is None:
+                return
+            js.prefix = self.fold(js.prefix, r)
+            js.prefix_k += 1
+
+    def checkpoint(self, js: JobMerge) -> None:
+        if js.prefix is None or js.prefix_k == js.ckpt_k:
+            return
+        data = _HDR.pack(_MAGIC, js.prefix_k) + encode_result(js.prefix)
+        self.storage.write_bytes(self.storage.checkpoint_rel(js.job_id), data, fsync=True)
+        if not self.settings.keep_unit_results:
+            for i in range(js.ckpt_k, js.prefix_k):
+                path = self.backend.task_info(js.job_id, f"u{i}").get("result", "")
+                self.storage.delete(path)
+        js.ckpt_k = js.prefix_k
+        js.last_ckpt = time.monotonic()
+
+    def preview(self, js: JobMerge, final=None) -> None:
+        """The preview: the canonical prefix plus the early units held in memory."""
+        total, n = final, len(js.seen)
+        if total is None:
+            for r in ([js.prefix] if js.prefix is not None else []) + list(js.cache.values()):
+                total = self.fold(None, r) if total is None else self.fold(total, r)
+            n = js.prefix_k + len(js.cache)
+        if total is None:
+            return
+        img, _ = self.kernel.assemble(js.scene, js.settings, total, js.norm, n)
+        rel = self.storage.preview_rel(js.job_id)
+        tmp = self.storage.tmp_path(rel)
+        try:
+            self._imageio().write_png(str(tmp), img)
+            self.storage.commit(tmp, rel)
+        finally:
+            tmp.unlink(missing_ok=True)
+        self.backend.update_job(js.job_id, {"preview_png": rel})
+        js.dirty = False
+        js.last_preview = time.monotonic()
+
+    def _imageio(self):
+        mod = getattr(self.kernel, "_farm_imageio", None)  # test kernels bring their own
+        if mod is None:
+            from mltfarm.services.render import imageio as mod
+        return mod
+
+    def finalize(self, job_id: str) -> bool:
+        job = self.backend.get_job(job_id)
+        if job is None or job.state != JobState.MERGING:
+            return False
+        js = self.state(job_id)
+        if js is None:
+            return False
+        done = self.backend.done_indices(job_id, "u")
+        for i in done:
+            self._add(js, i)
+        if len(js.seen) != len(done):
+            return False  # a result was lost and requeued: the job went back to rendering
+        total = js.prefix
+        for i in sorted(i for i in js.seen if i >= js.prefix_k):  # gaps (time budget only)
+            r = self._load(js, i)
+            if r is None:
+                return False
+            total = self.fold(total, r)
+        if total is None:
+            self.backend.fail_job(job_id, "no unit results to merge")
+            return False
+        img, meta = self.kernel.assemble(js.scene, js.settings, total, js.norm, len(done))
+        meta = dict(meta or {})  # deterministic only: the EXR is bitwise reproducible
+        io = self._imageio()
+        out = {}
+        for ext, write in (
+            ("exr", lambda p: io.write_exr(p, img, meta)),
+            ("png", lambda p: io.write_png(p, img)),
+        ):
+            rel = self.storage.result_rel(job_id, ext)
+            tmp = self.storage.tmp_path(rel)
+            try:
+                write(str(tmp))
+                self.storage.commit(tmp, rel)
+            finally:
+                tmp.unlink(missing_ok=True)
+            out[f"result_{ext}"] = rel
+        self.preview(js, final=total)  # the final image as the last preview
+        out["preview_png"] = self.storage.preview_rel(job_id)
+        ok = self.backend.transition(job_id, (JobState.MERGING,), JobState.DONE, out)
+        if ok and not self.settings.keep_unit_results:
+            self.storage.cleanup_intermediates(job_id)
+        self.jobs.pop(job_id, None)
+        log.info("job %s: done (%d units) -> %s", job_id, len(done), out["result_exr"])
+        return ok
+
+    # -- loop -------------------------------------------------------------------------------------
+    def handle(self, ev: dict[str, str]) -> None:
+        typ, job_id = ev.get("type"), ev.get("job", "")
+        if typ == "task_done" and ev.get("kind") == "u":
+            js = self.state(job_id)
+            if js is not None:
+                self._add(js, int(ev["index"]), ev.get("result") or None)
+        elif typ == "state" and ev.get("state") == JobState.MERGING:
+            self.finalize(job_id)
+        elif typ in ("canceled", "deleted") or (
+            typ == "state" and ev.get("state") in (JobState.FAILED, JobState.CANCELED)
+        ):
+            self.jobs.pop(job_id, None)
+
+    def tick(self) -> None:
+        active = set(self.backend.active_job_ids())
+        for j in list(self.jobs):
+            if j not in active:
+                self.jobs.pop(j, None)
+        for j in sorted(active):
+            job = self.backend.get_job(j)
+            if job is None:
+                continue
+            if job.state == JobState.MERGING:
+                self.finalize(j)
+            elif job.state == JobState.RENDERING:
+                self.state(j)
+        now = time.monotonic()
+        for js in list(self.jobs.values()):
+            if js.dirty and now - js.last_preview >= self.settings.preview_interval_seconds:
+                self.preview(js)
+            if now - js.last_ckpt >= self.settings.checkpoint_interval_seconds:
+                self.checkpoint(js)
+        n, secs = self.merged - self._flushed[0], self.merge_seconds - self._flushed[1]
+        if n:
+            self.backend.incr_metrics({"merged_results": n, "merge_seconds": secs})
+            self._flushed = (self.merged, self.merge_seconds)
+
+    def step(self, block_ms: int) -> int:
+        events = self.backend.read_events("merger", self.consumer, 100, block_ms)
+        for _, ev in events:
+            try:
+                self.handle(ev)
+            except TRANSIENT:
+                raise
+            except Exception:
+                log.exception("merger: event %s failed", ev)
+                self.jobs.pop(ev.get("job", ""), None)  # rebuilt from the store next time
+        self.backend.ack_events("merger", [eid for eid, _ in events])
+        return len(events)
+
+    def run(self, stop: threading.Event) -> None:
+        ttl = int(self.settings.lease_seconds * 1000)
+        block_ms = max(1, int(min(self.settings.tick_seconds, 1.0) * 1000))
+        last_tick, have_lock = 0.0, False
+        while not stop.is_set():
+            try:
+                if not self.backend.acquire_lock("merger", self.owner, ttl):
+                    if have_lock:
+                        log.warning("merger lock lost; standing by")
+                        self.jobs.clear()
+                    have_lock = False
+                    stop.wait(min(1.0, ttl / 3000))
+                    continue
+                if not have_lock:
+                    log.info("merger %s active", self.owner)
+                    have_lock = True
+                self.step(block_ms)
+                if time.monotonic() - last_tick >= self.settings.tick_seconds:
+                    last_tick = time.monotonic()
+                    self.tick()
+            except TRANSIENT as e:
+                log.warning("merger: state store unreachable (%s); retrying", e)
+                self.jobs.clear()
+                stop.wait(1.0)
+            except Exception:
+                log.exception("merger loop error")
+                stop.wait(1.0)
+        for js in list(self.jobs.values()):
+            try:
+                self.checkpoint(js)
+            except Exception:
+                log.exception("final checkpoint of %s failed", js.job_id)
+        with contextlib.suppress(*TRANSIENT):
+            self.backend.release_lock("merger", self.owner)

@@ -1,0 +1,501 @@
+"""An in-process backend with the same semantics as the Redis one (the embedded local farm,
+and unit tests). Thread-safe; leases are deadlines checked when a worker claims."""
+
+from __future__ import annotations
+
+import copy
+import threading
+import time
+from collections import OrderedDict
+from typing import Any
+
+from ..jobs import TERMINAL, Job
+from ..redis_keys import DEFAULT_PRIORITY, PRIORITIES
+from .base import ClaimedTask, Outcome, QueueConfig, seconds_bucket
+
+
+class MemoryBackend:
+    def __init__(self, config: QueueConfig | None = None) -> None:
+        self.config = config or QueueConfig()
+        self._lock = threading.RLock()
+        self._bell = threading.Condition(self._lock)
+        self._seq = 0
+        self._eid = 0
+        self.jobs: dict[str, Job] = {}
+        self.plans: dict[str, dict[str, Any]] = {}
+        self.order: list[str] = []
+        self.tasks: dict[tuple[str, str], dict[str, Any]] = {}
+        self.queues: dict[int, OrderedDict[int, tuple[str, str]]] = {
+            p: OrderedDict() for p in range(PRIORITIES)
+        }
+        self.wfail: dict[str, dict[str, int]] = {}
+        self.done: dict[tuple[str, str], set[int]] = {}
+        self.workers: dict[str, dict[str, Any]] = {}
+        self.events: list[tuple[str, dict[str, str]]] = []
+        self.cursors: dict[str, int] = {}
+        self.locks: dict[str, tuple[str, float]] = {}
+        self.counters: dict[str, float] = {}
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _emit(self, **f: Any) -> None:
+        self.events.append((f"{len(self.events) + 1}-0", {k: str(v) for k, v in f.items()}))
+        self._bell.notify_all()
+
+    def _ring(self) -> None:
+        self._seq += 1
+        self._bell.notify_all()
+
+    def _count(self, name: str, v: float = 1.0) -> None:
+        self.counters[name] = self.counters.get(name, 0.0) + v
+
+    def _push(self, job: Job, tid: str) -> None:
+        self._eid += 1
+        t = self.tasks[(job.id, tid)]
+        t["entry"] = self._eid
+        t["state"] = "queued"
+        self.queues[job.priority][self._eid] = (job.id, tid)
+
+    def _drop_entry(self, t: dict[str, Any]) -> None:
+        for q in self.queues.values():
+            q.pop(t.get("entry", -1), None)
+
+    def _tids(self, job: Job) -> list[str]:
+        tids = [f"b{i}" for i in range(job.n_bootstrap)]
+        if job.n_bootstrap:
+            tids.append("n0")
+        return tids + [f"u{i}" for i in range(job.n_units)]
+
+    def _purge(self, job: Job, kind: str, keep_one: bool) -> int:
+        n, kept = 0, not keep_one
+        for tid in self._tids(job):
+            if kind and tid[0] != kind:
+                continue
+            t = self.tasks.get((job.id, tid))
+            if t and t["state"] == "queued":
+                if not kept:
+                    kept = True
+                    continue
+                self._drop_entry(t)
+                t["state"] = "dropped"
+                n += 1
+                if tid[0] == "u":
+                    job.units_dropped += 1
+        return n
+
+    def _terminal(self, job: Job, state: str, err: str | None) -> None:
+        job.state = state
+        job.finished_at = time.time()
+        if err:
+            job.error = err
+        self._purge(job, "", False)
+        self._emit(type="state", job=job.id, state=state)
+
+    def _live(self, job_id: str) -> Job | None:
+        return self.jobs.get(job_id)
+
+    # -- jobs ----------------------------------------------------------------------------------
+    def create_job(self, job: Job, plan: dict[str, Any]) -> None:
+        with self._lock:
+            self.jobs[job.id] = copy.deepcopy(job)
+            self.plans[job.id] = copy.deepcopy(plan)
+            self.order.append(job.id)
+            self._emit(type="created", job=job.id)
+
+    def get_job(self, job_id: str) -> Job | None:
+        with self._lock:
+            j = self.jobs.get(job_id)
+            return copy.deepcopy(j) if j else None
+
+    def get_plan(self, job_id: str) -> dict[str, Any] | None:
+        with self._lock:
+            return copy.deepcopy(self.plans.get(job_id))
+
+    def list_jobs(self, limit: int = 100, offset: int = 0) -> list[Job]:
+        with self._lock:
+            ids = list(reversed(self.order))[offset : offset + limit]
+            return [copy.deepcopy(self.jobs[i]) for i in ids]
+
+    def active_job_ids(self) -> list[str]:
+        with self._lock:
+            return sorted(i for i, j in self.jobs.items() if j.state not in TERMINAL)
+
+    def transition(self, job_id, expect, new, fields=None) -> bool:
+        with self._lock:
+            job = self.jobs.get(job_id)
+            if job is None or job.state not in [str(e) for e in expect]:
+                return False
+            for k, v in (fields or {}).items():
+                setattr(job, k, v)
+            if new in TERMINAL:
+                self._terminal(job, str(new), None)
+            else:
+                job.state = str(new)
+                self._emit(type="state", job=job_id, state=new)
+            return True
+
+    def update_job(self, job_id: str, fields: dict[str, Any]) -> None:
+        with self._lock:
+            job = self.jobs.get(job_id)
+            if job:
+                for k, v in fields.items():
+                    setattr(job, k, v)
+
+    def _end(self, job_id: str, state: str, err: str | None) -> str | None:
+        with self._lock:
+            job = self.jobs.get(job_id)
+            if job is None:
+                return None
+            if job.state in TERMINAL:
+                return job.state
+            self._terminal(job, state, err)
+            if state == "canceled":
+                self._emit(type="canceled", job=job_id)
+            return state
+
+    def fail_job(self, job_id: str, error: str) -> bool:
+        return self._end(job_id, "failed", error) == "failed"
+
+    def cancel_job(self, job_id: str) -> str | None:
+        return self._end(job_id, "canceled", None)
+
+    def delete_job(self, job_id: str) -> bool:
+        with self._lock:
+            job = self.jobs.get(job_id)
+            if job is None:
+                return False
+            self._end(job_id, "canceled", None)
+            for tid in self._tids(job):
+                self.tasks.pop((job_id, tid), None)
+            del self.jobs[job_id]
+            self.plans.pop(job_id, None)
+            self.order.remove(job_id)
+            self._emit(type="deleted", job=job_id)
+            return True
+
+    # -- tasks ---------------------------------------------------------------------------------
+    def enqueue(self, job_id: str, kind: str, indices: list[int], costs: list[float]) -> int:
+        with self._lock:
+            job = self.jobs.get(job_id)
+            if job is None or job.state in TERMINAL:
+                return -1
+            n = 0
+            for i, c in zip(indices, costs, strict=True):
+                tid = f"{kind}{int(i)}"
+                if (job_id, tid) in self.tasks:
+                    continue
+                self.tasks[(job_id, tid)] = {
+                    "kind": kind,
+                    "index": int(i),
+                    "state": "queued",
+                    "attempt": 0,
+                    "failures": 0,
+                    "cost": float(c),
+                    "result": "",
+                    "error": "",
+                }
+                self._push(job, tid)
+                n += 1
+            if n:
+                self._ring()
+            return n
+
+    def task_info(self, job_id: str, tid: str) -> dict[str, str]:
+        with self._lock:
+            t = self.tasks.get((job_id, tid))
+            return {k: str(v) for k, v in t.items()} if t else {}
+
+    def done_indices(self, job_id: str, kind: str) -> list[int]:
+        with self._lock:
+            return sorted(self.done.get((job_id, kind), set()))
+
+    def drop_queued(self, job_id: str, kind: str, keep_one: bool = False) -> int:
+        with self._lock:
+            job = self.jobs.get(job_id)
+            return self._purge(job, kind, keep_one) if job else 0
+
+    def requeue_done(self, job_id: str, tid: str, reason: str) -> bool:
+        with self._lock:
+            job, t = self.jobs.get(job_id), self.tasks.get((job_id, tid))
+            if not job or not t or job.state in TERMINAL or t["state"] != "done":
+                return False
+            if t["kind"] == "u":
+                job.units_done -= 1
+                job.cost_done -= t["cost"]
+                self.done[(job_id, "u")].discard(t["index"])
+            elif t["kind"] == "b":
+                job.bootstrap_done -= 1
+                self.done[(job_id, "b")].discard(t["index"])
+            else:
+                job.norm = ""
+            t.update(result="", error=reason)
+            self._push(job, tid)
+            self._ring()
+            if job.state == "merging":
+                job.state = "rendering"
+            return True
+
+    # -- worker side ---------------------------------------------------------------------------
+    def _try(self, job_id: str, tid: str, worker: str, consumer: str) -> ClaimedTask | str | None:
+        job, t = self.jobs.get(job_id), self.tasks.get((job_id, tid))
+        if job is None or t is None:
+            return None
+        if job.state in TERMINAL:
+            t["state"] = "dropped"
+            return None
+        if self.wfail.get(job_id, {}).get(worker, 0) >= self.config.ban_after:
+            self._push(job, tid)
+            return "BANNED"
+        t["attempt"] += 1
+        t.update(state="running", worker=worker, consumer=consumer, claimed_at=time.time())
+        t["lease_until"] = time.monotonic() + self.config.lease_ms / 1e3
+        job.running += 1
+        return ClaimedTask(job_id, tid, t["attempt"], consumer, worker, str(t["entry"]))
+
+    def claim(self, worker: str, consumer: str, reclaim: bool = True) -> ClaimedTask | str:
+        with self._lock:
+            now = time.monotonic()
+            if reclaim:
+                expired = [
+                    k
+                    for k, t in self.tasks.items()
+                    if t["state"] == "running" and t["lease_until"] < now
+                ]
+                for job_id, tid in expired:
+                    job, t = self.jobs[job_id], self.tasks[(job_id, tid)]
+                    job.running -= 1
+                    self._count("leases_expired")
+                    if job.state in TERMINAL:
+                        t["state"] = "dropped"
+                        continue
+                    t["failures"] += 1
+                    prev = t.get("worker", "")
+                    wf = self.wfail.setdefault(job_id, {})
+                    wf[prev] = wf.get(prev, 0) + 1
+                    err = f"lease expired: worker {prev} stopped renewing it"
+                    t["error"] = err
+                    self._emit(type="task_failed", job=job_id, tid=tid, error=err)
+                    if t["failures"] >= self.config.max_attempts:
+                        t["state"] = "failed"
+                        msg = f"task {tid} failed {t['failures']} times; last error: {err}"
+                        self._terminal(job, "failed", msg)
+                        continue
+                    self._push(job, tid)
+            for p in reversed(range(PRIORITIES)):
+                q = self.queues[p]
+                rotated: set[int] = set()
+                while q:
+                    eid, (job_id, tid) = next(iter(q.items()))
+                    if eid in rotated:
+                        break
+                    del q[eid]
+                    r = self._try(job_id, tid, worker, consumer)
+                    if isinstance(r, ClaimedTask):
+                        return r
+                    if r == "BANNED":
+                        rotated.add(self._eid)
+            return str(self._seq)
+
+    def wait_for_work(self, token: str, timeout: float) -> None:
+        with self._bell:
+            if self._seq <= int(token or 0):
+                self._bell.wait(timeout)
+
+    def _check(self, t: ClaimedTask) -> tuple[Job | None, dict | None, bool]:
+        job, task = self.jobs.get(t.job_id), self.tasks.get((t.job_id, t.tid))
+        ok = bool(job and task and task["attempt"] == t.attempt and task["state"] == "running")
+        return job, task, ok
+
+    def heartbeat(self, t: ClaimedTask) -> Outcome:
+        with self._lock:
+            job, task, ok = self._check(t)
+            if not ok:
+                return Outcome.LOST
+            if job.state in TERMINAL:
+                return Outcome.CANCEL
+            task["lease_until"] = time.monotonic() + self.config.lease_ms / 1e3
+            return Outcome.OK
+
+    def _finish(self, job: Job, task: dict) -> bool:
+        """Common end of a running attempt; False if the job is over (task dropped)."""
+        job.running -= 1
+        if job.state in TERMINAL:
+            task["state"] = "dropped"
+            return False
+        return True
+
+    def complete(self, t, result, counts, seconds, extra=None) -> Outcome:
+        with self._lock:
+            job, task = self.jobs.get(t.job_id), self.tasks.get((t.job_id, t.tid))
+            if not job or not task:
+                return Outcome.CANCELED
+            if task["attempt"] != t.attempt:
+                self._count("stale_rejected")
+                return Outcome.STALE
+            if task["state"] == "done":
+                return Outcome.DUPLICATE if task["result"] == result else Outcome.STALE
+            if task["state"] != "running":
+                return Outcome.CANCELED
+            if not self._finish(job, task):
+                return Outcome.CANCELED
+            task.update(state="done", result=result, seconds=seconds)
+            kind, idx = task["kind"], task["index"]
+            if kind == "u":
+                job.units_done += 1
+                job.cost_done += task["cost"]
+                self.done.setdefault((t.job_id, "u"), set()).add(idx)
+                for k, v in counts.items():
+                    job.counts[k] = job.counts.get(k, 0.0) + float(v)
+            elif kind == "b":
+                job.bootstrap_done += 1
+                self.done.setdefault((t.job_id, "b"), set()).add(idx)
+            else:
+                job.norm = result
+            for k, v in (extra or {}).items():
+                setattr(job, k, float(v) if k == "b" else v)
+            w = self.workers.get(t.worker)
+            if w is not None:
+                w["tasks_done"] = w.get("tasks_done", 0) + 1
+            self._count("tasks_done")
+            self._count("task_seconds_sum", seconds)
+            self._count("task_seconds_count")
+            self._count(f"task_seconds_le:{seconds_bucket(seconds)}")
+            self._emit(
+                type="task_done",
+                job=t.job_id,
+                tid=t.tid,
+                kind=kind,
+                index=idx,
+                attempt=t.attempt,
+                result=result,
+            )
+            return Outcome.OK
+
+    def fail(self, t: ClaimedTask, error: str, fatal: bool = False) -> Outcome:
+        with self._lock:
+            job, task, ok = self._check(t)
+            if not job or not task:
+                return Outcome.CANCELED
+            if not ok:
+                return Outcome.STALE
+            if not self._finish(job, task):
+                return Outcome.CANCELED
+            task["failures"] += 1
+            task["error"] = error
+            wf = self.wfail.setdefault(t.job_id, {})
+            wf[t.worker] = wf.get(t.worker, 0) + 1
+            w = self.workers.get(t.worker)
+            if w is not None:
+                w["tasks_failed"] = w.get("tasks_failed", 0) + 1
+            self._count("tasks_failed")
+            self._emit(type="task_failed", job=t.job_id, tid=t.tid, error=error)
+            if fatal or task["failures"] >= self.config.max_attempts:
+                task["state"] = "failed"
+                msg = (
+                    error
+                    if fatal
+                    else (f"task {t.tid} failed {task['failures']} times; last error: {error}")
+                )
+                self._terminal(job, "failed", msg)
+                return Outcome.JOB_FAILED
+            self._push(job, t.tid)
+            self._ring()
+            return Outcome.RETRY
+
+    def release(self, t: ClaimedTask) -> Outcome:
+        with self._lock:
+            job, task, ok = self._check(t)
+            if not job or not task:
+                return Outcome.CANCELED
+            if not ok:
+                return Outcome.STALE
+            if not self._finish(job, task):
+                return Outcome.CANCELED
+            self._push(job, t.tid)
+            self._ring()
+            return Outcome.OK
+
+    def worker_heartbeat(self, info: dict[str, Any]) -> None:
+        with self._lock:
+            w = self.workers.setdefault(info["id"], {"tasks_done": 0, "tasks_failed": 0})
+            w.update(info)
+            w["last_heartbeat"] = time.time()
+
+    def worker_stopped(self, wid: str) -> None:
+        with self._lock:
+            if wid in self.workers:
+                self.workers[wid].update(state="stopped", current=[])
+
+    def list_workers(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return [copy.deepcopy(w) for w in self.workers.values()]
+
+    def live_worker_ids(self, max_age: float) -> list[str]:
+        with self._lock:
+            now = time.time()
+            return [
+                i
+                for i, w in self.workers.items()
+                if w.get("state") != "stopped" and now - w["last_heartbeat"] <= max_age
+            ]
+
+    def worker_failures(self, job_id: str) -> dict[str, int]:
+        with self._lock:
+            return dict(self.wfail.get(job_id, {}))
+
+    # -- events, locks, metrics ------------------------------------------------------------------
+    def read_events(self, group, consumer, count, block_ms):
+        with self._bell:
+            cur = self.cursors.get(group, 0)
+            if cur >= len(self.events) and block_ms:
+                self._bell.wait(block_ms / 1e3)
+            cur = self.cursors.get(group, 0)
+            out = self.events[cur : cur + count]
+            self.cursors[group] = cur + len(out)
+            return list(out)
+
+    def ack_events(self, group: str, ids: list[str]) -> None:
+        pass
+
+    def acquire_lock(self, name: str, owner: str, ttl_ms: int) -> bool:
+        with self._lock:
+            cur = self.locks.get(name)
+            if cur is None or cur[0] == owner or cur[1] < time.monotonic():
+                self.locks[name] = (owner, time.monotonic() + ttl_ms / 1e3)
+                return True
+            return False
+
+    def release_lock(self, name: str, owner: str) -> None:
+        with self._lock:
+            if self.locks.get(name, ("",))[0] == owner:
+                del self.locks[name]
+
+    def incr_metrics(self, values: dict[str, float]) -> None:
+        with self._lock:
+            for k, v in values.items():
+                self._count(k, v)
+
+    def metrics(self) -> dict[str, Any]:
+        with self._lock:
+            by_state: dict[str, int] = {}
+            for j in self.jobs.values():
+                by_state[j.state] = by_state.get(j.state, 0) + 1
+            return {
+                "jobs_by_state": by_state,
+                "queue_depth": {p: len(q) for p, q in self.queues.items()},
+                "workers": len(self.live_worker_ids(3 * self.config.lease_ms / 1e3)),
+                "counters": dict(self.counters),
+            }
+
+    def ping(self) -> bool:
+        return True
+
+    def wake_all(self) -> None:
+        """Wake every waiting worker (used when a local farm shuts down)."""
+        with self._lock:
+            self._ring()
+
+    def close(self) -> None:
+        pass
+
+
+__all__ = ["MemoryBackend", "DEFAULT_PRIORITY"]

@@ -1,0 +1,134 @@
+"""The scheduler: turns jobs into tasks and moves them through their states.
+
+``reconcile(job)`` is idempotent and looks only at the state store, so the scheduler can be
+restarted (or run twice) at any time:
+
+* ``queued``: enqueue the bootstrap ranges (MLT) or the units (pt/bdpt); start the clock.
+* ``bootstrapping``: once every range is done, enqueue the normalization task ``n0`` (a
+  worker runs ``finish_bootstrap``: b and the chain start states); once it is done, enqueue
+  the units, each a batch of chains x mutations sized by the kernel's plan.
+* ``rendering``: when every unit is done (or, with a time budget, when the deadline has
+  passed: queued units are dropped and running ones finish), move to ``merging``.
+
+Priorities are honoured by the queue (a stream per priority level). Events wake the
+scheduler; a periodic tick catches deadlines and anything an event missed.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+
+from .jobs import Job, JobState
+from .queue.base import TRANSIENT, Backend
+from .settings import FarmSettings
+
+log = logging.getLogger("mltfarm.scheduler")
+
+
+class Scheduler:
+    def __init__(self, backend: Backend, settings: FarmSettings) -> None:
+        self.backend = backend
+        self.settings = settings
+        self.consumer = f"scheduler-{socket.gethostname()}"
+
+    def reconcile(self, job_id: str) -> None:
+        b = self.backend
+        job = b.get_job(job_id)
+        if job is None or job.terminal:
+            return
+        now = time.time()
+        if job.state == JobState.QUEUED:
+            deadline = job.settings.get("time_budget")
+            fields = {"started_at": now}
+            if deadline:
+                fields["deadline"] = now + float(deadline)
+            if job.n_bootstrap:
+                b.enqueue(job_id, "b", list(range(job.n_bootstrap)), [1.0] * job.n_bootstrap)
+                b.transition(job_id, (JobState.QUEUED,), JobState.BOOTSTRAPPING, fields)
+            else:
+                self._enqueue_units(job)
+                b.transition(job_id, (JobState.QUEUED,), JobState.RENDERING, fields)
+            return
+        if job.state == JobState.BOOTSTRAPPING:
+            if job.bootstrap_done < job.n_bootstrap:
+                return
+            if not job.norm:
+                b.enqueue(job_id, "n", [0], [1.0])
+                return
+            self._enqueue_units(job)
+            b.transition(job_id, (JobState.BOOTSTRAPPING,), JobState.RENDERING)
+            return
+        if job.state == JobState.RENDERING:
+            self._check_banned(job)
+            if (
+                job.deadline
+                and now >= job.deadline
+                and job.units_done + job.units_dropped < job.n_units
+            ):
+                keep = job.units_done + job.running == 0
+                n = b.drop_queued(job_id, "u", keep_one=keep)
+                if n:
+                    log.info("job %s: time budget over, dropped %d queued units", job_id, n)
+                job = b.get_job(job_id) or job
+            if job.units_done + job.units_dropped >= job.n_units and job.running == 0:
+                if job.units_done == 0:
+                    b.fail_job(job_id, "no unit finished within the time budget")
+                    return
+                b.transition(job_id, (JobState.RENDERING,), JobState.MERGING)
+
+    def _enqueue_units(self, job: Job) -> None:
+        plan = self.backend.get_plan(job.id) or {}
+        costs = list(plan.get("unit_cost") or [1.0] * job.n_units)
+        if len(costs) != job.n_units:
+            costs = [1.0] * job.n_units
+        self.backend.enqueue(job.id, "u", list(range(job.n_units)), costs)
+
+    def _check_banned(self, job: Job) -> None:
+        """Fail a job that no live worker may run any more (all of them failed on it)."""
+        fails = self.backend.worker_failures(job.id)
+        if not fails:
+            return
+        live = self.backend.live_worker_ids(max_age=3 * self.settings.heartbeat + 5)
+        ban = self.settings.ban_after_failures
+        if live and all(fails.get(w, 0) >= ban for w in live):
+            info = [self.backend.task_info(job.id, f"u{i}") for i in range(min(job.n_units, 64))]
+            errs = [t.get("error") for t in info if t.get("error")]
+            self.backend.fail_job(
+                job.id,
+                f"every live worker failed on this job {ban}+ times; last error: "
+                + (errs[-1] if errs else "unknown"),
+            )
+
+    def tick(self) -> None:
+        for job_id in self.backend.active_job_ids():
+            try:
+                self.reconcile(job_id)
+            except Exception:
+                log.exception("reconcile %s failed", job_id)
+
+    def run(self, stop: threading.Event) -> None:
+        last_tick = 0.0
+        block_ms = max(1, int(self.settings.tick_seconds * 1000))
+        while not stop.is_set():
+            try:
+                events = self.backend.read_events("scheduler", self.consumer, 200, block_ms)
+                seen = []
+                for _, ev in events:
+                    j = ev.get("job")
+                    if j and j not in seen and ev.get("type") != "deleted":
+                        seen.append(j)
+                for j in seen:
+                    self.reconcile(j)
+                self.backend.ack_events("scheduler", [eid for eid, _ in events])
+                if time.monotonic() - last_tick >= self.settings.tick_seconds:
+                    last_tick = time.monotonic()
+                    self.tick()
+            except TRANSIENT as e:
+                log.warning("scheduler: state store unreachable (%s); retrying", e)
+                stop.wait(1.0)
+            except Exception:
+                log.exception("scheduler loop error")
+                stop.wait(1.0)

@@ -1,0 +1,84 @@
+"""Farm settings (pydantic-settings): every knob reads ``MLTFARM_<NAME>`` from the environment.
+
+One object is shared by the API, scheduler, merger, workers and the CLI. Times are seconds.
+"""
+
+from __future__ import annotations
+
+import importlib
+from functools import lru_cache
+from pathlib import Path
+from types import ModuleType
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_KERNEL = "mltfarm.services.render.kernel"
+
+
+class FarmSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="MLTFARM_", extra="ignore")
+
+    # connections and storage
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    namespace: str = Field("mltfarm", pattern=r"^[A-Za-z0-9_.-]{1,40}$")
+    storage_dir: Path = Path("farm-data")
+    api_token: str | None = None
+    kernel_module: str = DEFAULT_KERNEL
+
+    # queue semantics
+    lease_seconds: float = Field(30.0, gt=0.0, le=60.0)
+    heartbeat_seconds: float | None = Field(None, gt=0.0)
+    max_attempts: int = Field(3, ge=1, le=100)
+    ban_after_failures: int = Field(2, ge=1, le=100)
+    idle_wait_seconds: float = Field(2.0, gt=0.0)
+    shutdown_grace_seconds: float = Field(20.0, ge=0.0)
+    events_maxlen: int = Field(100_000, ge=1000)
+
+    # merger
+    preview_interval_seconds: float = Field(2.0, ge=0.0)
+    checkpoint_interval_seconds: float = Field(5.0, ge=0.0)
+    keep_unit_results: bool = False
+    merge_cache_bytes: int = Field(512 * 2**20, ge=0)
+
+    # scheduler
+    tick_seconds: float = Field(0.5, gt=0.0)
+
+    # input limits (the API rejects anything above with a 4xx)
+    max_width: int = Field(4096, ge=1)
+    max_height: int = Field(4096, ge=1)
+    max_pixels: int = Field(4096 * 4096, ge=1)
+    max_spp: int = Field(1 << 16, ge=1)
+    max_mpp: float = Field(1e5, gt=0)
+    max_mutations: float = Field(2e11, gt=0)
+    max_samples: float = Field(2e11, gt=0)
+    max_chains: int = Field(1 << 20, ge=1)
+    max_bootstrap: int = Field(10_000_000, ge=1)
+    max_time_budget: float = Field(7 * 86400.0, gt=0)
+    max_upload_bytes: int = Field(256 * 2**20, ge=1024)
+    max_bundle_uncompressed: int = Field(1024 * 2**20, ge=1024)
+    max_bundle_members: int = Field(2000, ge=1)
+    max_inline_scene_bytes: int = Field(64 * 2**20, ge=1024)
+
+    @model_validator(mode="after")
+    def _heartbeat(self) -> FarmSettings:
+        if self.heartbeat_seconds is None:
+            self.heartbeat_seconds = self.lease_seconds / 3.0
+        if self.heartbeat_seconds >= self.lease_seconds:
+            raise ValueError("heartbeat_seconds must be shorter than lease_seconds")
+        return self
+
+    @property
+    def heartbeat(self) -> float:
+        assert self.heartbeat_seconds is not None
+        return self.heartbeat_seconds
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> FarmSettings:
+    return FarmSettings()
+
+
+def load_kernel(module: str | None = None) -> ModuleType:
+    """The render kernel module (``MLTFARM_KERNEL_MODULE`` overrides it, e.g. in tests)."""
+    return importlib.import_module(module or get_settings().kernel_module)

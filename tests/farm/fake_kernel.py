@@ -1,0 +1,234 @@
+"""A small stand-in for mltfarm.services.render.kernel with the same contract.
+
+Scenes are real (the native JSON format through the scene compiler); renders are fake but
+deterministic: every unit's film is a pure function of (scene hash, settings, unit, b).
+``MLTFARM_FAKE_UNIT_SECONDS`` makes each unit sleep (to kill workers mid-task), and
+``MLTFARM_FAKE_FAIL_UNIT`` makes that unit index raise.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+class NoLightError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    integrator: str = "pt"
+    spp: int = 16
+    mpp: float = 16.0
+    chains: int = 256
+    bootstrap: int = 100_000
+    p_large: float = 0.3
+    seed: int = 0
+    max_depth: int | None = None
+    width: int | None = None
+    height: int | None = None
+    time_budget: float | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d) -> RenderSettings:
+        return RenderSettings(**d)
+
+
+@dataclass
+class Plan:
+    bootstrap_ranges: list[tuple[int, int]]
+    n_units: int
+    unit_cost: list[float]
+
+
+def _blob(obj) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **obj)
+    return buf.getvalue()
+
+
+def _unblob(data: bytes) -> dict:
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+@dataclass
+class BootstrapPart:
+    weights: np.ndarray
+
+    def to_bytes(self) -> bytes:
+        return _blob({"w": self.weights})
+
+    @staticmethod
+    def from_bytes(b: bytes) -> BootstrapPart:
+        return BootstrapPart(_unblob(b)["w"])
+
+
+@dataclass
+class Normalization:
+    b: float
+
+    def to_bytes(self) -> bytes:
+        return json.dumps({"b": self.b}).encode()
+
+    @staticmethod
+    def from_bytes(b: bytes) -> Normalization:
+        return Normalization(float(json.loads(b)["b"]))
+
+
+@dataclass
+class UnitResult:
+    film: np.ndarray
+    counts: dict = field(default_factory=dict)
+
+    def to_bytes(self) -> bytes:
+        return _blob({"film": self.film, "counts": np.array(json.dumps(self.counts))})
+
+    @staticmethod
+    def from_bytes(b: bytes) -> UnitResult:
+        d = _unblob(b)
+        return UnitResult(d["film"], json.loads(str(d["counts"])))
+
+
+TINY = {
+    "name": "tiny",
+    "film": {"width": 16, "height": 12},
+    "materials": {"white": {"type": "diffuse"}},
+    "shapes": [
+        {"type": "rectangle", "material": "white"},
+        {
+            "type": "rectangle",
+            "material": "white",
+            "emission": [1, 1, 1],
+            "to_world": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1, 2], [0, 0, 0, 1]],
+        },
+    ],
+}
+DARK = {**TINY, "name": "dark", "shapes": [TINY["shapes"][0]]}
+# Units of "slow" take 0.5 s and of "veryslow" 30 s (to kill, stop or cancel them mid-task).
+DELAY = {"slow": 0.5, "veryslow": 30.0, "crash": 0.0}  # units of "crash" kill the process
+# (distinct heights: the content hash, which caches scenes, ignores names)
+BUILTIN = {
+    "tiny": TINY,
+    "dark": DARK,
+    **{
+        n: {**TINY, "name": n, "film": {"width": 16, "height": 13 + i}} for i, n in enumerate(DELAY)
+    },
+}
+
+
+def load_job_scene(source):
+    from mltfarm.services.render.scene.compile import compile_scene
+    from mltfarm.services.render.scene.model import SceneDescription
+
+    if str(source) in BUILTIN:
+        return compile_scene(SceneDescription.model_validate(BUILTIN[str(source)]))
+    p = Path(source)
+    if p.suffix == ".xml":
+        from mltfarm.services.render.scene.loader import load_scene
+
+        desc, base = load_scene(p)
+        return compile_scene(desc, base)
+    if p.suffix != ".json":
+        raise ValueError(f"unknown scene {source!r}")
+    desc = SceneDescription.model_validate_json(p.read_text())
+    return compile_scene(desc, p.parent)
+
+
+def _wh(scene, s):
+    return int(s.width or scene.width), int(s.height or scene.height)
+
+
+def plan(scene, s: RenderSettings) -> Plan:
+    mlt = s.integrator in ("pssmlt", "mmlt", "mlt")
+    n = max(1, math.ceil((s.mpp if mlt else s.spp) / 4))
+    ranges = [(i * 1000, (i + 1) * 1000) for i in range(3)] if mlt else []
+    return Plan(ranges, n, [1.0 + (i % 3) for i in range(n)])
+
+
+def _rng(scene, s, *key):
+    h = hashlib.sha256(f"{scene.content_hash}:{s.seed}:{s.integrator}:{key}".encode()).digest()
+    return np.random.Generator(np.random.Philox(key=int.from_bytes(h[:8], "little")))
+
+
+def run_bootstrap(scene, s, start, stop):
+    return BootstrapPart(_rng(scene, s, "boot", start, stop).random(stop - start))
+
+
+def finish_bootstrap(scene, s, parts):
+    if s.integrator not in ("pssmlt", "mmlt", "mlt"):
+        return None
+    if scene.lights.count == 0:
+        raise NoLightError("no light path found in the bootstrap")
+    w = np.concatenate([p.weights for p in parts])
+    return Normalization(float(w.mean()))
+
+
+def run_unit(scene, s, unit, norm):
+    delay = DELAY.get(scene.name, float(os.environ.get("MLTFARM_FAKE_UNIT_SECONDS", "0") or 0))
+    if os.environ.get("MLTFARM_FAKE_FAIL_UNIT") == str(unit):
+        raise RuntimeError(f"unit {unit} always fails")
+    if scene.name == "crash":
+        os._exit(3)
+    t0 = time.perf_counter()
+    if delay:
+        time.sleep(delay)
+    w, h = _wh(scene, s)
+    film = _rng(scene, s, "unit", unit).random((h, w, 3)) * (norm.b if norm else 1.0)
+    mlt = s.integrator in ("pssmlt", "mmlt", "mlt")
+    counts = {
+        "samples": 0 if mlt else 4 * w * h,
+        "mutations": 4 * w * h if mlt else 0,
+        "accepted": w * h,
+        "nonfinite": 0,
+        "rays": 8 * w * h,
+        "embree_seconds": 0.001,
+        "seconds": time.perf_counter() - t0,
+    }
+    return UnitResult(film, counts)
+
+
+def merge_films(results):
+    film = results[0].film.copy()
+    counts = dict(results[0].counts)
+    for r in results[1:]:
+        film += r.film
+        for k, v in r.counts.items():
+            counts[k] = counts.get(k, 0) + v
+    return UnitResult(film, counts)
+
+
+def assemble(scene, s, total, norm, n_units_done):
+    img = (total.film / max(1, n_units_done)).astype(np.float32)
+    return img, {"integrator": s.integrator, "units": int(n_units_done)}
+
+
+class _ImageIO:
+    @staticmethod
+    def write_exr(path, img, metadata):
+        np.save(path + ".npy", img)
+        os.replace(path + ".npy", path)
+
+    @staticmethod
+    def write_png(path, img):
+        Path(path).write_bytes(b"\x89PNG fake " + hashlib.sha256(img.tobytes()).digest())
+
+    @staticmethod
+    def read_exr(path):
+        with open(path, "rb") as f:
+            return np.load(f), {}
+
+
+_farm_imageio = _ImageIO()

@@ -1,0 +1,73 @@
+"""The embedded local farm (``mltfarm render``) with the fake kernel and real processes."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+from mltfarm.services.jobs import RenderParams
+from mltfarm.services.local import render_local
+from mltfarm.services.settings import FarmSettings
+
+FAKE = "tests.farm.fake_kernel"
+
+
+def _fs(**kw):
+    return FarmSettings(kernel_module=FAKE, lease_seconds=5, idle_wait_seconds=0.5, **kw)
+
+
+def test_same_bits_with_one_or_two_workers(tmp_path):
+    p = RenderParams(integrator="pt", spp=24, seed=3)
+    a = render_local("tiny", p, tmp_path / "a.exr", workers=1, settings=_fs())
+    b = render_local("tiny", p, tmp_path / "b.exr", workers=2, settings=_fs())
+    assert a.exr.read_bytes() == b.exr.read_bytes()
+    assert a.png.exists() and a.job.units_done == 6
+    c = render_local(
+        "tiny", p.model_copy(update={"seed": 4}), tmp_path / "c.exr", workers=2, settings=_fs()
+    )
+    assert c.exr.read_bytes() != a.exr.read_bytes()
+
+
+def test_mlt_job_bootstraps_normalizes_and_renders(tmp_path):
+    p = RenderParams(integrator="pssmlt", mpp=8, seed=1)
+    r = render_local("tiny", p, tmp_path / "m.exr", workers=2, settings=_fs())
+    assert r.job.state == "done" and r.job.b is not None and r.job.bootstrap_done == 3
+    assert r.counts["mutations"] > 0
+
+
+def test_no_light_fails_with_the_kernel_message(tmp_path):
+    with pytest.raises(RuntimeError, match="NoLightError"):
+        render_local(
+            "dark",
+            RenderParams(integrator="pssmlt", mpp=4),
+            tmp_path / "d.exr",
+            workers=1,
+            settings=_fs(),
+        )
+
+
+def test_a_unit_that_always_fails_fails_the_job(tmp_path, monkeypatch):
+    monkeypatch.setenv("MLTFARM_FAKE_FAIL_UNIT", "1")
+    with pytest.raises(RuntimeError, match="u1 failed 3 times.*always fails"):
+        render_local(
+            "tiny",
+            RenderParams(spp=12),
+            tmp_path / "f.exr",
+            workers=1,
+            settings=_fs(ban_after_failures=5),
+        )
+    assert not (tmp_path / "f.exr").exists()
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(".mltfarm-")]
+
+
+def test_time_budget_stops_dispatching(tmp_path):
+    p = RenderParams(spp=160, time_budget=1.5)  # 40 units of 0.5 s: far more than the budget
+    r = render_local("slow", p, tmp_path / "t.exr", workers=2, settings=_fs())
+    assert r.job.state == "done" and 1 <= r.job.units_done < 40
+    assert r.job.units_done + r.job.units_dropped == 40
+    assert r.wall_seconds < 8
+
+
+def test_a_kernel_that_kills_its_process_fails_the_job_not_the_worker(tmp_path):
+    with pytest.raises(RuntimeError, match="executor exited with code 3"):
+        render_local("crash", RenderParams(spp=8), tmp_path / "x.exr", workers=1, settings=_fs())

@@ -1,0 +1,172 @@
+"""The merger with the fake kernel: canonical order, dedup, restarts, lost files."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from mltfarm.services.jobs import JobState, RenderParams, make_job
+from mltfarm.services.merger import Merger
+from mltfarm.services.queue.base import ClaimedTask, QueueConfig
+from mltfarm.services.queue.memory import MemoryBackend
+from mltfarm.services.settings import FarmSettings
+from mltfarm.services.storage import Storage
+
+from tests.farm import fake_kernel as fk
+
+
+@pytest.fixture
+def farm(tmp_path):
+    fs = FarmSettings(
+        storage_dir=tmp_path / "store",
+        kernel_module="tests.farm.fake_kernel",
+        preview_interval_seconds=0,
+        checkpoint_interval_seconds=0,
+    )
+    b = MemoryBackend(QueueConfig())
+    st = Storage(fs.storage_dir)
+    scene = fk.load_job_scene("tiny")
+    st.save_scene(scene)
+    params = RenderParams(spp=32)
+    s = fk.RenderSettings.from_dict(params.to_settings_dict())
+    job, plan = make_job(scene, s, fk.plan(scene, s), params, 5, "tiny")
+    b.create_job(job, plan)
+    b.transition(job.id, (JobState.QUEUED,), JobState.RENDERING)
+    b.enqueue(job.id, "u", list(range(job.n_units)), [1.0] * job.n_units)
+    return fs, b, st, scene, s, job
+
+
+def _run(b, st, scene, s, job, order):
+    """Run units in the given completion order (as workers would), results into storage."""
+    claimed = {}
+    while True:
+        t = b.claim("w", "w/0", False)
+        if not isinstance(t, ClaimedTask):
+            break
+        claimed[t.index] = t
+    for i in order:
+        t = claimed[i]
+        rel = st.task_result_rel(job.id, t.tid, t.attempt)
+        r = fk.run_unit(scene, s, i, None)
+        st.write_bytes(rel, r.to_bytes())
+        b.complete(t, rel, r.counts, 0.1)
+
+
+def _reference(scene, s, n):
+    total = None
+    for i in range(n):
+        r = fk.run_unit(scene, s, i, None)
+        total = r if total is None else fk.merge_films([total, r])
+    return fk.assemble(scene, s, total, None, n)[0]
+
+
+def _pump(m, b, n=50):
+    for _ in range(n):
+        if not m.step(0):
+            break
+    m.tick()
+
+
+def test_out_of_order_results_fold_in_canonical_order(farm):
+    fs, b, st, scene, s, job = farm
+    m = Merger(b, fs, fk)
+    order = list(reversed(range(job.n_units)))
+    _run(b, st, scene, s, job, order)
+    _pump(m, b)
+    assert b.transition(job.id, (JobState.RENDERING,), JobState.MERGING)
+    _pump(m, b)
+    j = b.get_job(job.id)
+    assert j.state == JobState.DONE
+    img, _ = fk._farm_imageio.read_exr(str(st.path(j.result_exr)))
+    ref = _reference(scene, s, job.n_units)
+    assert img.tobytes() == ref.tobytes()
+    assert not st.path(f"jobs/{job.id}/units").exists()  # intermediates cleaned up
+
+
+def test_duplicate_events_count_once(farm):
+    fs, b, st, scene, s, job = farm
+    m = Merger(b, fs, fk)
+    _run(b, st, scene, s, job, range(job.n_units))
+    events = b.read_events("merger", "x", 1000, 0)
+    b.cursors["merger"] = 0
+    for _, ev in events * 3:
+        m.handle(ev)
+    js = m.jobs[job.id]
+    assert js.prefix_k == job.n_units and m.duplicates >= 2 * job.n_units
+    ref = _reference(scene, s, job.n_units)
+    got, _ = fk.assemble(scene, s, js.prefix, None, job.n_units)
+    assert got.tobytes() == ref.tobytes()
+
+
+def test_restart_mid_job_loses_and_doubles_nothing(farm):
+    fs, b, st, scene, s, job = farm
+    n = job.n_units
+    m1 = Merger(b, fs, fk)
+    claimed = {}
+    while isinstance(t := b.claim("w", "w/0", False), ClaimedTask):
+        claimed[t.index] = t
+
+    def finish(i):
+        t = claimed[i]
+        rel = st.task_result_rel(job.id, t.tid, t.attempt)
+        r = fk.run_unit(scene, s, i, None)
+        st.write_bytes(rel, r.to_bytes())
+        b.complete(t, rel, r.counts, 0.1)
+
+    for i in [0, 1, 3, 2, 5]:
+        finish(i)
+    _pump(m1, b)  # checkpoint interval 0: prefix 0..3 checkpointed, unit files deleted
+    assert m1.jobs[job.id].prefix_k == 4
+    assert not st.exists(b.task_info(job.id, "u0")["result"])
+    del m1  # crash: in-memory state gone
+    m2 = Merger(b, fs, fk)
+    for i in range(n):
+        if i not in (0, 1, 2, 3, 5):
+            finish(i)
+    _pump(m2, b)
+    b.transition(job.id, (JobState.RENDERING,), JobState.MERGING)
+    _pump(m2, b)
+    j = b.get_job(job.id)
+    assert j.state == JobState.DONE
+    img, _ = fk._farm_imageio.read_exr(str(st.path(j.result_exr)))
+    assert img.tobytes() == _reference(scene, s, n).tobytes()
+
+
+def test_lost_result_file_is_run_again(farm):
+    fs, b, st, scene, s, job = farm
+    m = Merger(b, fs.model_copy(update={"checkpoint_interval_seconds": 1e9}), fk)
+    _run(b, st, scene, s, job, range(job.n_units))
+    st.delete(b.task_info(job.id, "u1")["result"])
+    _pump(m, b)
+    assert b.task_info(job.id, "u1")["state"] == "queued"
+    assert b.get_job(job.id).units_done == job.n_units - 1
+
+
+def test_preview_is_written_while_rendering(farm):
+    fs, b, st, scene, s, job = farm
+    m = Merger(b, fs, fk)
+    _run(b, st, scene, s, job, [0])
+    _pump(m, b)
+    j = b.get_job(job.id)
+    assert j.preview_png and st.exists(j.preview_png)
+    assert np.isfinite(len(st.read_bytes(j.preview_png)))
+    time.sleep(0)
+
+
+def test_fold_equals_the_kernels_merge_films_bitwise(tmp_path):
+    k = pytest.importorskip("mltfarm.services.render.kernel")
+    fs = FarmSettings(storage_dir=tmp_path, kernel_module="mltfarm.services.render.kernel")
+    m = Merger(MemoryBackend(), fs, k)
+    rng = np.random.default_rng(0)
+    rs = []
+    for i in range(7):
+        film = rng.random((5, 4, 3)) * 10.0 ** rng.integers(-8, 8)
+        film[0, 0, 0] = -0.0
+        rs.append(k.UnitResult(film=film, counts={"samples": float(i + 1), "rays": 0.5 * i}))
+    acc = None
+    for r in rs:
+        acc = m.fold(acc, r)
+    ref = k.merge_films(rs)
+    assert acc.film.tobytes() == ref.film.tobytes() and acc.counts == ref.counts
+    assert rs[0].film[0, 0, 0] == 0 and np.signbit(rs[0].film[0, 0, 0])  # inputs untouched

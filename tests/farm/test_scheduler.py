@@ -1,0 +1,93 @@
+"""The scheduler's state machine on the in-memory backend (tasks finished by hand)."""
+
+from __future__ import annotations
+
+import time
+
+from mltfarm.services.jobs import TRANSITIONS, Job, JobState, can_transition, new_job_id
+from mltfarm.services.queue.base import ClaimedTask, QueueConfig
+from mltfarm.services.queue.memory import MemoryBackend
+from mltfarm.services.scheduler import Scheduler
+from mltfarm.services.settings import FarmSettings
+
+
+def _job(b, n_units=3, n_bootstrap=0, budget=None) -> Job:
+    settings = {"integrator": "pssmlt" if n_bootstrap else "pt", "spp": 4, "mpp": 4}
+    if budget:
+        settings["time_budget"] = budget
+    j = Job(id=new_job_id(), n_units=n_units, n_bootstrap=n_bootstrap, settings=settings,
+            bootstrap_ranges=[[i, i + 1] for i in range(n_bootstrap)], created_at=time.time(),
+            width=4, height=3, cost_total=float(n_units))  # fmt: skip
+    b.create_job(j, {"bootstrap_ranges": j.bootstrap_ranges, "n_units": n_units,
+                     "unit_cost": [1.0] * n_units})  # fmt: skip
+    return j
+
+
+def _finish_all(b, worker="w", extra=None) -> list[str]:
+    done = []
+    while isinstance(t := b.claim(worker, worker + "/0", True), ClaimedTask):
+        b.complete(t, f"r/{t.tid}", {"samples": 1}, 0.1, extra if t.kind == "n" else None)
+        done.append(t.tid)
+    return done
+
+
+def test_transition_table():
+    assert can_transition("queued", "bootstrapping") and can_transition("rendering", "canceled")
+    assert not can_transition("done", "rendering") and not TRANSITIONS[JobState.FAILED]
+
+
+def test_pt_job_goes_straight_to_rendering_then_merging():
+    b = MemoryBackend()
+    s = Scheduler(b, FarmSettings())
+    j = _job(b)
+    s.tick()
+    got = b.get_job(j.id)
+    assert got.state == JobState.RENDERING and got.started_at and got.deadline is None
+    assert _finish_all(b) == ["u0", "u1", "u2"]
+    s.tick()
+    assert b.get_job(j.id).state == JobState.MERGING
+
+
+def test_mlt_job_bootstraps_then_normalizes_then_renders():
+    b = MemoryBackend()
+    s = Scheduler(b, FarmSettings())
+    j = _job(b, n_units=2, n_bootstrap=3)
+    s.tick()
+    assert b.get_job(j.id).state == JobState.BOOTSTRAPPING
+    assert _finish_all(b) == ["b0", "b1", "b2"]
+    s.tick()
+    assert _finish_all(b, extra={"b": "0.25"}) == ["n0"]
+    s.tick()
+    got = b.get_job(j.id)
+    assert got.state == JobState.RENDERING and got.b == 0.25 and got.norm == "r/n0"
+    assert _finish_all(b) == ["u0", "u1"]
+    s.tick()
+    assert b.get_job(j.id).state == JobState.MERGING
+    s.tick()  # idempotent
+    assert b.get_job(j.id).state == JobState.MERGING
+
+
+def test_time_budget_drops_queued_units_and_merges_what_is_done():
+    b = MemoryBackend()
+    s = Scheduler(b, FarmSettings())
+    j = _job(b, n_units=10, budget=0.2)
+    s.tick()
+    t = b.claim("w", "w/0", True)
+    b.complete(t, "r", {}, 0.1)
+    time.sleep(0.25)
+    s.tick()
+    got = b.get_job(j.id)
+    assert got.units_dropped == 9 and got.state == JobState.MERGING
+
+
+def test_a_job_no_live_worker_may_run_fails():
+    b = MemoryBackend(QueueConfig(max_attempts=10, ban_after=1))
+    s = Scheduler(b, FarmSettings(ban_after_failures=1))
+    j = _job(b, n_units=1)
+    s.tick()
+    b.worker_heartbeat({"id": "w", "host": "h", "pid": 1, "procs": 1, "state": "idle"})
+    t = b.claim("w", "w/0", True)
+    b.fail(t, "segfault in the kernel")
+    s.tick()
+    got = b.get_job(j.id)
+    assert got.state == JobState.FAILED and "segfault" in got.error

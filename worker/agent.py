@@ -1,0 +1,252 @@
+"""A worker: one slot per core, each a thread that claims tasks and drives an executor
+child process, renewing the task's lease while the kernel runs.
+
+Shutdown: :meth:`WorkerAgent.drain` stops claiming and lets running tasks finish for
+``grace`` seconds; then (or on :meth:`hard_stop`) executors are killed and their tasks handed
+back to the queue (``release``), so another worker picks them up at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import secrets
+import socket
+import threading
+import time
+from typing import Any
+
+from mltfarm.services.queue.base import TRANSIENT, Backend, ClaimedTask, Outcome
+from mltfarm.services.settings import FarmSettings
+from mltfarm.services.storage import Storage
+
+from .executor import Executor
+
+log = logging.getLogger("mltfarm.worker")
+
+
+class WorkerAgent:
+    def __init__(
+        self,
+        backend: Backend,
+        settings: FarmSettings,
+        procs: int | None = None,
+        worker_id: str | None = None,
+    ) -> None:
+        self.backend = backend
+        self.settings = settings
+        self.storage = Storage(settings.storage_dir)
+        self.procs = max(1, int(procs or os.cpu_count() or 1))
+        self.host = socket.gethostname()
+        self.id = worker_id or f"{self.host}-{os.getpid()}-{secrets.token_hex(3)}"
+        self.started_at = time.time()
+        self._draining = threading.Event()
+        self._hard = threading.Event()
+        self._done = threading.Event()
+        self.current: list[ClaimedTask | None] = [None] * self.procs
+        self.stats = {"tasks_done": 0, "tasks_failed": 0, "stale": 0, "handed_back": 0}
+        self._threads: list[threading.Thread] = []
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def start(self) -> None:
+        self._heartbeat_once()
+        for i in range(self.procs):
+            t = threading.Thread(target=self._slot, args=(i,), name=f"slot-{i}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        hb = threading.Thread(target=self._heartbeat_loop, name="worker-hb", daemon=True)
+        hb.start()
+
+    def run(self) -> None:
+        self.start()
+        self.join()
+
+    def join(self, timeout: float | None = None) -> None:
+        for t in self._threads:
+            t.join(timeout)
+        self._done.set()
+        with contextlib.suppress(*TRANSIENT):
+            self.backend.worker_stopped(self.id)
+
+    def drain(self, grace: float | None = None) -> None:
+        """Stop claiming; kill and hand back whatever still runs after ``grace`` seconds."""
+        self._draining.set()
+        grace = self.settings.shutdown_grace_seconds if grace is None else grace
+        timer = threading.Timer(grace, self._hard.set)
+        timer.daemon = True
+        timer.start()
+        self._wake()
+
+    def _wake(self) -> None:
+        wake = getattr(self.backend, "wake_all", None)
+        if wake is not None:
+            wake()
+
+    def hard_stop(self) -> None:
+        self._draining.set()
+        self._hard.set()
+        self._wake()
+
+    # -- heartbeats -------------------------------------------------------------------------------
+    def _info(self) -> dict[str, Any]:
+        cur = [f"{t.job_id}/{t.tid}#{t.attempt}" for t in self.current if t is not None]
+        state = "draining" if self._draining.is_set() else ("busy" if cur else "idle")
+        return {
+            "id": self.id,
+            "host": self.host,
+            "pid": os.getpid(),
+            "procs": self.procs,
+            "state": state,
+            "started_at": repr(self.started_at),
+            "current": cur,
+        }
+
+    def _heartbeat_once(self) -> None:
+        try:
+            self.backend.worker_heartbeat(self._info())
+        except TRANSIENT as e:
+            log.warning("worker heartbeat failed: %s", e)
+
+    def _heartbeat_loop(self) -> None:
+        while not self._done.wait(self.settings.heartbeat):
+            self._heartbeat_once()
+
+    # -- slots ---------------------------------------------------------------------------------
+    def _retry(self, fn, *args, what: str = "call"):
+        delay = 0.2
+        deadline = time.monotonic() + 600
+        while True:
+            try:
+                return fn(*args)
+            except TRANSIENT as e:
+                if time.monotonic() > deadline or self._hard.is_set():
+                    log.error("%s failed, giving up: %s", what, e)
+                    return None
+                log.warning("%s failed (%s); retrying", what, e)
+                time.sleep(delay)
+                delay = min(delay * 2, 5.0)
+
+    def alive(self) -> int:
+        """How many slots are running."""
+        return sum(t.is_alive() for t in self._threads)
+
+    def _slot(self, i: int) -> None:
+        ex = Executor(str(self.storage.root), self.settings.kernel_module)
+        try:
+            ex.start()
+        except Exception:
+            log.exception("slot %d: cannot start an executor process", i)
+            return
+        consumer = f"{self.id}/{i}"
+        reclaim_every = self.settings.lease_seconds / 2
+        last_reclaim = 0.0
+        try:
+            while not self._draining.is_set():
+                try:
+                    now = time.monotonic()
+                    reclaim = now - last_reclaim >= reclaim_every
+                    r = self.backend.claim(self.id, consumer, reclaim)
+                    if reclaim:
+                        last_reclaim = now
+                    if isinstance(r, str):
+                        self.backend.wait_for_work(r, self.settings.idle_wait_seconds)
+                        continue
+                except TRANSIENT as e:
+                    log.warning("claim failed: %s", e)
+                    time.sleep(1.0)
+                    continue
+                self.current[i] = r
+                try:
+                    self._run_task(ex, r)
+                except Exception:
+                    log.exception("slot %d: task %s/%s crashed the slot", i, r.job_id, r.tid)
+                    ex.kill()
+                    self._retry(self.backend.release, r, what="release")
+                finally:
+                    self.current[i] = None
+        finally:
+            ex.stop()
+
+    def _request(self, t: ClaimedTask) -> dict[str, Any] | None:
+        job = self.backend.get_job(t.job_id)
+        if job is None:
+            return None
+        req: dict[str, Any] = {
+            "scene_hash": job.scene_hash,
+            "settings": job.settings,
+            "out": self.storage.task_result_rel(t.job_id, t.tid, t.attempt),
+        }
+        if t.kind == "b":
+            start, stop = job.bootstrap_ranges[t.index]
+            req.update(op="bootstrap", start=start, stop=stop)
+        elif t.kind == "n":
+            parts = [
+                self.backend.task_info(t.job_id, f"b{i}").get("result", "")
+                for i in range(job.n_bootstrap)
+            ]
+            if not all(parts):
+                raise RuntimeError("normalization started before every bootstrap part was done")
+            req.update(op="normalize", parts=parts)
+        else:
+            req.update(op="unit", unit=t.index, norm=job.norm or None)
+        return req
+
+    def _run_task(self, ex: Executor, t: ClaimedTask) -> None:
+        req = self._request(t)
+        if req is None:
+            self._retry(self.backend.release, t, what="release")
+            return
+        log.info("running %s/%s attempt %d", t.job_id, t.tid, t.attempt)
+        ex.submit(req)
+        hb_every = self.settings.heartbeat
+        next_hb = time.monotonic() + hb_every
+        while True:
+            try:
+                msg = ex.poll(min(0.25, hb_every))
+            except EOFError as e:
+                ex.close()
+                self.stats["tasks_failed"] += 1
+                self._retry(self.backend.fail, t, f"executor crashed: {e}", what="fail")
+                return
+            if msg is not None:
+                break
+            if self._hard.is_set():
+                ex.kill()
+                self.stats["handed_back"] += 1
+                self._retry(self.backend.release, t, what="release")
+                return
+            if time.monotonic() >= next_hb:
+                next_hb = time.monotonic() + hb_every
+                try:
+                    st = self.backend.heartbeat(t)
+                except TRANSIENT as e:
+                    log.warning("lease renewal failed: %s", e)
+                    continue
+                if st in (Outcome.LOST, Outcome.CANCEL):
+                    log.info("%s/%s: %s; stopping it", t.job_id, t.tid, st)
+                    ex.kill()
+                    if st == Outcome.CANCEL:
+                        self._retry(self.backend.release, t, what="release")
+                    return
+        if msg.get("ok"):
+            out = self._retry(
+                self.backend.complete,
+                t,
+                req["out"],
+                msg["counts"],
+                msg["seconds"],
+                msg["extra"],
+                what="complete",
+            )
+            if out in (Outcome.OK, Outcome.DUPLICATE):
+                self.stats["tasks_done"] += 1
+            else:
+                self.stats["stale"] += 1
+                self.storage.delete(req["out"])
+        else:
+            self.stats["tasks_failed"] += 1
+            log.warning("%s/%s failed: %s", t.job_id, t.tid, msg.get("error"))
+            self._retry(
+                self.backend.fail, t, msg.get("error", "error"), bool(msg.get("fatal")), what="fail"
+            )

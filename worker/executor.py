@@ -1,0 +1,213 @@
+"""The kernel side of a worker slot: a child process that runs tasks through the kernel.
+
+The parent (:mod:`.agent`) talks to it over a pipe; killing the child is how a canceled or
+lost task stops at once. Scenes are cached by content hash, so a chain of units on one scene
+loads it (and lets the kernel build its BVH) once per process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import time
+import traceback
+from collections import OrderedDict
+from typing import Any
+
+SCENE_CACHE = 4
+
+
+def _fatal_types(kernel) -> tuple[type[BaseException], ...]:
+    out: list[type[BaseException]] = []
+    for name in ("NoLightError", "SceneError"):
+        t = getattr(kernel, name, None)
+        if isinstance(t, type) and issubclass(t, BaseException):
+            out.append(t)
+    try:
+        from mltfarm.services.render.scene.compile import SceneError
+
+        out.append(SceneError)
+    except Exception:  # the renderer may not be importable in tests with a fake kernel
+        pass
+    return tuple(out)
+
+
+class TaskRunner:
+    """Runs one request dict; used in the child process (and directly in tests)."""
+
+    def __init__(self, storage_root: str, kernel_module: str) -> None:
+        from mltfarm.services.settings import load_kernel
+        from mltfarm.services.storage import Storage, encode_result
+
+        self._encode = encode_result
+
+        self.kernel = load_kernel(kernel_module)
+        self.storage = Storage(storage_root)
+        self.scenes: OrderedDict[str, Any] = OrderedDict()
+        self.fatal = _fatal_types(self.kernel)
+
+    def scene(self, content_hash: str):
+        sc = self.scenes.get(content_hash)
+        if sc is None:
+            sc = self.storage.load_scene(content_hash)
+            self.scenes[content_hash] = sc
+            while len(self.scenes) > SCENE_CACHE:
+                self.scenes.popitem(last=False)
+        else:
+            self.scenes.move_to_end(content_hash)
+        return sc
+
+    def run(self, req: dict[str, Any]) -> dict[str, Any]:
+        k = self.kernel
+        t0 = time.perf_counter()
+        try:
+            scene = self.scene(req["scene_hash"])
+            s = k.RenderSettings.from_dict(req["settings"])
+            op = req["op"]
+            counts: dict[str, float] = {}
+            extra: dict[str, str] = {}
+            if op == "bootstrap":
+                data = k.run_bootstrap(scene, s, int(req["start"]), int(req["stop"])).to_bytes()
+            elif op == "normalize":
+                parts = [
+                    k.BootstrapPart.from_bytes(self.storage.read_bytes(p)) for p in req["parts"]
+                ]
+                norm = k.finish_bootstrap(scene, s, parts)
+                data = norm.to_bytes() if norm is not None else b""
+                if norm is not None:
+                    extra["b"] = repr(float(norm.b))
+            elif op == "unit":
+                norm = None
+                if req.get("norm"):
+                    norm = k.Normalization.from_bytes(self.storage.read_bytes(req["norm"]))
+                r = k.run_unit(scene, s, int(req["unit"]), norm)
+                data = self._encode(r)
+                counts = {str(n): float(v) for n, v in dict(r.counts).items()}
+            else:
+                raise ValueError(f"unknown op {op!r}")
+            self.storage.write_bytes(req["out"], data)
+            return {
+                "ok": True,
+                "counts": counts,
+                "extra": extra,
+                "seconds": time.perf_counter() - t0,
+            }
+        except self.fatal as e:
+            return {"ok": False, "fatal": True, "error": f"{type(e).__name__}: {e}"}
+        except Exception as e:
+            tb = traceback.format_exc(limit=6)
+            return {
+                "ok": False,
+                "fatal": False,
+                "error": f"{type(e).__name__}: {e}",
+                "traceback": tb,
+            }
+
+
+def _child_main(conn, storage_root: str, kernel_module: str) -> None:
+    import signal
+
+    # The parent decides when we stop (a process-group SIGTERM must not kill a running task
+    # before the worker could hand it back); if the parent dies, we go too.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    parent = os.getppid()
+
+    def watchdog() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    import threading
+
+    threading.Thread(target=watchdog, daemon=True).start()
+    runner = TaskRunner(storage_root, kernel_module)
+    conn.send({"ready": True, "pid": os.getpid()})
+    while True:
+        try:
+            req = conn.recv()
+        except EOFError:
+            return
+        if req is None:
+            return
+        conn.send(runner.run(req))
+
+
+class Executor:
+    """A child process plus its pipe; restartable."""
+
+    def __init__(self, storage_root: str, kernel_module: str) -> None:
+        self.storage_root = storage_root
+        self.kernel_module = kernel_module
+        self.ctx = mp.get_context("spawn")
+        self.proc: Any = None
+        self.conn: Any = None
+
+    def start(self) -> None:
+        parent, child = self.ctx.Pipe()
+        self.proc = self.ctx.Process(
+            target=_child_main, args=(child, self.storage_root, self.kernel_module), daemon=True
+        )
+        self.proc.start()
+        child.close()
+        self.conn = parent
+
+    def ensure(self) -> None:
+        if self.proc is None or not self.proc.is_alive():
+            self.close()
+            self.start()
+
+    def submit(self, req: dict[str, Any]) -> None:
+        self.ensure()
+        self.conn.send(req)
+
+    def poll(self, timeout: float) -> dict[str, Any] | None:
+        """The next reply within timeout (skipping the ready message), else None.
+
+        Raises ``EOFError`` if the child died."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if not self.conn.poll(max(0.0, left)):
+                if not self.proc.is_alive():
+                    raise EOFError(self._exit_message())
+                return None
+            try:
+                msg = self.conn.recv()
+            except (EOFError, OSError) as e:
+                raise EOFError(self._exit_message()) from e
+            if "ready" not in msg:
+                return msg
+
+    def _exit_message(self) -> str:
+        self.proc.join(2)
+        code = self.proc.exitcode
+        if code is not None and code < 0:
+            return f"executor killed by signal {-code}"
+        return f"executor exited with code {code}"
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(5)
+        self.close()
+
+    def close(self) -> None:
+        if self.conn is not None:
+            with contextlib.suppress(OSError):
+                self.conn.close()
+        self.conn = None
+        if self.proc is not None and not self.proc.is_alive():
+            self.proc.join(0)
+        self.proc = None
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.is_alive():
+            try:
+                self.conn.send(None)
+                self.proc.join(3)
+            except (OSError, BrokenPipeError):
+                pass
+        self.kill()
