@@ -224,7 +224,12 @@ def _light_table(
             cutoff = math.radians(light.cutoff_angle)
             beam = math.radians(light.beam_width if light.beam_width else light.cutoff_angle * 0.75)
             beam = min(beam, cutoff)
-            cone = 2 * math.pi * (1 - math.cos(0.5 * (cutoff + beam)))
+            # The exact solid-angle integral of Mitsuba's profile (1 inside the beam,
+            # linear in angle to 0 at the cutoff): 2 pi (1 - (sin c - sin b) / (c - b)).
+            if cutoff - beam > 1e-9:
+                cone = 2 * math.pi * (1 - (math.sin(cutoff) - math.sin(beam)) / (cutoff - beam))
+            else:
+                cone = 2 * math.pi * (1 - math.cos(cutoff))
             rows.append(dict(kind=LIGHT_SPOT, radiance=I, position=m4[:3, 3], to_world=frame,
                              cutoff=cutoff, cos_cutoff=math.cos(cutoff), beam_width=beam,
                              power=cone * float(LUMINANCE @ I)))  # fmt: skip
