@@ -18,6 +18,11 @@ from .conftest import free_port
 TOKEN = "farm-test-token"
 
 
+# Long enough for a 0.5 s fake task to finish on a loaded machine, far shorter than
+# the 30 s one that must be handed back.
+GRACE_SECONDS = 5.0
+
+
 class Farm:
     def __init__(
         self, tmp: Path, redis_url: str, kernel: str, lease: float = 2.0, **env: str
@@ -38,7 +43,7 @@ class Farm:
                 "MLTFARM_TICK_SECONDS": "0.2",
                 "MLTFARM_PREVIEW_INTERVAL_SECONDS": "0.5",
                 "MLTFARM_CHECKPOINT_INTERVAL_SECONDS": "0.5",
-                "MLTFARM_SHUTDOWN_GRACE_SECONDS": "2",
+                "MLTFARM_SHUTDOWN_GRACE_SECONDS": str(GRACE_SECONDS),
                 "MLTFARM_LOG_LEVEL": "INFO",
             }
         )

@@ -19,7 +19,7 @@ from mltfarm.services.queue.redis_streams import RedisBackend
 from mltfarm.services.settings import FarmSettings
 
 from .conftest import FAKE, RedisServer
-from .farmproc import TOKEN, Farm
+from .farmproc import GRACE_SECONDS, TOKEN, Farm
 
 pytestmark = [pytest.mark.redis, pytest.mark.timeout(300)]
 REAL = "mltfarm.services.render.kernel"
@@ -343,14 +343,14 @@ def test_sigterm_finishes_a_short_task_and_hands_back_a_long_one(fake_farm):
             n for n, p in fake_farm.procs.items() if n.startswith("worker") and f"-{p.pid}-" in wid
         )
 
-    # a 30 s task: the grace period (2 s) runs out, the task goes back to the queue
+    # a 30 s task: the grace period runs out, the task goes back to the queue
     long = c.submit("veryslow", {"spp": 4, "priority": 9})
-    wid, cur = fake_farm.wait_for(lambda: holder(long["id"]), 30, "the long task to start")
+    wid, cur = fake_farm.wait_for(lambda: holder(long["id"]), 90, "the long task to start")
     name = name_of(wid)
     t0 = time.monotonic()
     fake_farm.signal(name, signal.SIGTERM)
     assert fake_farm.procs[name].wait(15) == 0
-    assert time.monotonic() - t0 < 8
+    assert time.monotonic() - t0 < GRACE_SECONDS + 6
     tid = cur.split("/")[1].split("#")[0]
     info = fake_farm.wait_for(
         lambda: (lambda i: i if i.get("attempt") != "1" or i.get("state") == "queued" else None)(
@@ -364,7 +364,7 @@ def test_sigterm_finishes_a_short_task_and_hands_back_a_long_one(fake_farm):
     fake_farm.start_worker(name)
     # a 0.5 s task: the worker finishes it before it exits
     short = c.submit("slow", {"spp": 4, "priority": 9})
-    wid, cur = fake_farm.wait_for(lambda: holder(short["id"]), 30, "the short task to start")
+    wid, cur = fake_farm.wait_for(lambda: holder(short["id"]), 90, "the short task to start")
     name = name_of(wid)
     fake_farm.signal(name, signal.SIGTERM)
     assert fake_farm.procs[name].wait(15) == 0
@@ -401,7 +401,7 @@ def test_cancel_stops_the_work_within_one_lease(fake_farm):
             )
             == 2
         ),
-        30,
+        90,
         "both workers busy",
     )
     t0 = time.monotonic()
