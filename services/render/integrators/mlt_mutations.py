@@ -112,7 +112,8 @@ def walk(ctx: SceneContext, o: np.ndarray, d: np.ndarray, steps: np.ndarray, U: 
 
 
 def sample_surface_dir(ctx: SceneContext, P: Paths, rows: np.ndarray, i: np.ndarray,
-                       toward: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+                       toward: np.ndarray, u: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Sample a direction at vertex i of P[rows] given the neighbour index ``toward``
     (the wo side). Returns (o, d, ok)."""
     p, ng, ns = P.p[rows, i], P.ng[rows, i], P.ns[rows, i]
@@ -193,7 +194,7 @@ def p_delete(L: np.ndarray, D: np.ndarray, amin: np.ndarray) -> np.ndarray:
     Z = np.zeros(L.shape)
     for dd in range(int(L.max()) if L.size else 0):
         Z += np.where(dd <= Dmax, _PD[dd + 1], 0.0)
-    ok = (D >= 0) & (D <= Dmax)
+    ok = (D >= 0) & (Dmax >= D)
     return np.where(ok, _PD[np.clip(D + 1, 0, _PD.size - 1)] / np.maximum(Z, 1e-300)
                     / np.maximum(L - D - amin, 1), 0.0)  # fmt: skip
 
@@ -207,7 +208,7 @@ def p_add(N: np.ndarray, D: np.ndarray, A: np.ndarray, B: np.ndarray, M: int) ->
     Z = np.zeros(N.shape)
     for k in range(M + 2):
         Z += np.where((k >= lo) & (k <= hi), _q(k - D), 0.0)
-    ok = (N >= lo) & (N <= hi)
+    ok = (lo <= N) & (hi >= N)
     return np.where(ok, _q(N - D) / np.maximum(Z, 1e-300), 0.0)
 
 
@@ -219,14 +220,15 @@ def strategy_sum(ctx: SceneContext, P: Paths, m: Measure, A: np.ndarray, C: np.n
     rows = np.arange(n)
     total = np.zeros(n)
     end = np.zeros((n, K), bool)
-    for i in range(K):
+    Kl = int(np.clip(P.L.max() if n else 1, 1, K))
+    for i in range(Kl):
         end[:, i] = nonspec(ctx, P, rows, np.full(n, i))
-    for sp in range(K + 1):
+    for sp in range(Kl + 1):
         live = sp <= C
         if not np.any(live):
             break
         prod = np.ones(n)
-        for i in range(K):
+        for i in range(Kl):
             in_l = (i >= A) & (i < A + sp)
             in_e = (i >= A + sp) & (i < A + C)
             prod *= np.where(in_l, m.p_light[:, i], np.where(in_e, m.p_eye[:, i], 1.0))

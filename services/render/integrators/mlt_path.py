@@ -156,6 +156,7 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
     rows = np.arange(n)
     L = P.L
     ok = L >= 2
+    Kl = int(np.clip(L.max() if n else 2, 2, K))  # loops stop at the longest path
     spec = specular(ctx, P)
     # Edges i -> i+1 (toward the eye): direction, squared length.
     e = P.p[:, 1:] - P.p[:, :-1]  # (n, K-1, 3)
@@ -166,7 +167,7 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
     coef = np.ones((n, K, 3))
     scale = np.ones((n, K))
     refl = np.zeros((n, K), bool)
-    for i in range(1, K - 1):
+    for i in range(1, Kl - 1):
         m = spec[:, i]
         if not np.any(m):
             continue
@@ -188,7 +189,7 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
     dl0 = is_delta_light(ctx, lid0) & (lid0 >= 0)
     F *= emitted(ctx, lid0, P.ng[:, 0], w[:, 0])
     in_dl_chain = dl0.copy()
-    for i in range(1, K):
+    for i in range(1, Kl):
         live = i < L - 1  # interior vertex
         is_cam = i == L - 1
         # edge (i-1, i): Jacobian of vertex i-1 seen from i, if i is a segment end
@@ -228,7 +229,7 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
     p_light[:, 0] = light_origin_pdf(ctx, lid0)
     acc, E, cos_a, nsp = np.zeros(n), np.ones(n), np.ones(n), np.zeros(n, np.int64)
     src_dl = dl0
-    for i in range(1, K):
+    for i in range(1, Kl):
         prev_end = (i - 1 == 0) | ~spec[:, i - 1]
         # direction pdf at i-1 toward i
         if i - 1 == 0:
@@ -251,7 +252,7 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
     p_eye = np.zeros((n, K))
     p_eye[rows, np.clip(L - 1, 0, K - 1)] = 1.0
     acc, nsp = np.zeros(n), np.zeros(n, np.int64)
-    for i in range(K - 2, -1, -1):
+    for i in range(Kl - 2, -1, -1):
         live = i <= L - 2
         nxt_cam = i + 1 == L - 1
         nxt_end = nxt_cam | ~spec[:, i + 1]

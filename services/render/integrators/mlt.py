@@ -1,0 +1,215 @@
+"""Veach's path-space Metropolis light transport (thesis ch. 11), chains in lockstep.
+
+The state of a chain is a whole path (:mod:`mlt_path`); each step picks one
+mutation per chain, with probabilities from ``RenderSettings.options``:
+
+* ``options["mlt_mutations"]``: dict of relative weights, keys
+  ``"bidir"`` (bidirectional mutation, Veach 11.3, the ergodic one),
+  ``"lens"`` (lens perturbation), ``"caustic"`` (caustic perturbation),
+  ``"multichain"`` (multi-chain perturbation: the lens edge, then each later
+  specular chain), ``"lens_subpath"`` (lens subpath mutation). Defaults: bidir 1,
+  lens 1, caustic 1, multichain 1, lens_subpath 0.5. A weight of 0 switches a
+  mutation off; missing keys take the default. bidir must stay > 0 (ergodicity).
+* ``options["mlt_lens_r1"]``, ``["mlt_lens_r2"]``: lens perturbation radii in pixels
+  (default Mitsuba 0.6: 0.1 px and the radius covering 5% of the image).
+* ``options["mlt_caustic_theta1"]``, ``["mlt_caustic_theta2"]``: caustic perturbation
+  angles in radians (default Veach: 1e-4 and 0.1); ``["mlt_multichain_theta1"]``,
+  ``["mlt_multichain_theta2"]`` the same for the multi-chain perturbation.
+
+Acceptance a = min(1, f(y) T(y->x) / (f(x) T(x->y))) with f the luminance of the
+path's measurement contribution; both y (weight a) and x (1 - a) are splatted as
+C / f at their raster pixel (expected values). Chains start from the shared
+resampled bootstrap (mmlt's: a BDPT (s, t) sample per path length, whose
+resampled paths are distributed as f), and b is mmlt's estimate, so
+image = film * b * pixels / mutations (kernel.assemble). A mutation that fails
+(a miss, TIR where the old path refracted, a specular vertex landing on a diffuse
+surface, leaving the image, ...) is a rejection; non-finite proposals are
+rejected and counted in counts["nonfinite"].
+
+Not implemented: Veach's / Mitsuba's ``separateDirect`` (direct lighting by a
+non-Metropolis estimator), and stratified image points for the lens subpath
+mutation (it draws them uniformly, which is correct but not stratified). A chain
+never deletes a point/spot light vertex (see mlt_mutations), so chains do not move
+between delta lights; with chains started in proportion to f this costs variance,
+not bias.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ..film import Film
+from . import mlt_mutations as mm
+from . import mlt_perturb as mp
+from .common import SceneContext
+from .mlt_path import Measure, Paths, measure
+from .pss import DOMAIN_CHAIN, stream_keys, uniforms
+from .subpath import camera_dims, camera_subpaths, light_dims, light_subpaths
+
+MUTATIONS = ("bidir", "lens", "caustic", "multichain", "lens_subpath")
+DEFAULT_WEIGHTS = {"bidir": 1.0, "lens": 1.0, "caustic": 1.0, "multichain": 1.0,
+                   "lens_subpath": 0.5}  # fmt: skip
+
+
+def mutation_weights(s: Any) -> np.ndarray:
+    opts = (s.options or {}).get("mlt_mutations") or {}
+    w = np.array([float(opts.get(k, DEFAULT_WEIGHTS[k])) for k in MUTATIONS])
+    if np.any(w < 0) or w.sum() <= 0 or w[0] <= 0:
+        bad = dict(zip(MUTATIONS, w, strict=True))
+        raise ValueError(f"mlt: bad mutation weights {bad} (bidir must be > 0)")
+    return w / w.sum()
+
+
+def start_paths_of(ctx: SceneContext, s: Any, index: np.ndarray, M: int) -> Paths:
+    """The paths of bootstrap samples ``index`` (mmlt's (s, t) strategy samples)."""
+    from . import mlt_common, mmlt
+
+    n = index.size
+    X = mlt_common.bootstrap_samples(s, index, mmlt.dims(M), M)
+    depth = 1 + index % M
+    Dc, Dl = camera_dims(M), light_dims(M)
+    Uc, Ul, Un = X[:, :Dc], X[:, Dc : Dc + Dl], X[:, Dc + Dl :]
+    sl, tl, _ = mmlt.choose_strategy(depth, Un[:, 0], not ctx.lights.has_area)
+    cam_ = ctx.camera
+    raster = np.column_stack([Uc[:, 0] * cam_.width, Uc[:, 1] * cam_.height])
+    cam = camera_subpaths(ctx, raster, Uc, tl)
+    lp = light_subpaths(ctx, Ul, sl)
+    K = M + 1
+    P = Paths.empty(n, K)
+    rows = np.arange(n)
+    ok = (cam.count >= tl) & (lp.count >= sl) & (sl + tl >= 2)
+    for i in range(K):
+        m = ok & (i < sl)
+        if np.any(m):
+            r = rows[m]
+            P.p[r, i], P.ng[r, i], P.ns[r, i] = lp.p[r, i], lp.ng[r, i], lp.ns[r, i]
+            P.mid[r, i], P.light[r, i] = lp.mid[r, i], lp.light[r, i]
+    m1 = ok & (sl == 1)
+    if np.any(m1) and not ctx.lights.empty:
+        r = rows[m1]
+        ls = ctx.lights.sample_li(cam.p[r, tl[r] - 1], Un[r, 1], Un[r, 2:4])
+        P.p[r, 0], P.ng[r, 0], P.ns[r, 0], P.light[r, 0] = ls.p, ls.n, ls.n, ls.light
+    for j in range(K):
+        m = ok & (j < tl)
+        if np.any(m):
+            r = rows[m]
+            i = sl[r] + tl[r] - 1 - j
+            P.p[r, i], P.ng[r, i], P.ns[r, i] = cam.p[r, j], cam.ng[r, j], cam.ns[r, j]
+            P.mid[r, i], P.light[r, i] = cam.mid[r, j], cam.light[r, j]
+    cam_v = ok
+    r = rows[cam_v]
+    P.ng[r, sl[r] + tl[r] - 1] = 0.0
+    P.L[:] = np.where(ok, sl + tl, 0)
+    return P
+
+
+def _merge_measure(dst: Measure, idx: np.ndarray, src: Measure) -> None:
+    for name in ("F", "pixel", "raster", "p_light", "p_eye", "spec", "refl", "lobe", "scale"):
+        getattr(dst, name)[idx] = getattr(src, name)
+
+
+def _rows_measure(m: Measure, idx: np.ndarray) -> Measure:
+    return Measure(*(getattr(m, k)[idx] for k in ("F", "pixel", "raster", "p_light", "p_eye",
+                                                   "spec", "refl", "lobe", "scale")))  # fmt: skip
+
+
+def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
+             ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
+    from .mlt_common import CHAINS_PER_UNIT, mutations_per_chain
+
+    w, h, M = s.resolved(ctx.scene)
+    chains = np.arange(unit * CHAINS_PER_UNIT, min((unit + 1) * CHAINS_PER_UNIT, s.chains))
+    film = Film(w, h)
+    stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains],
+                       mutations_per_chain(s, w * h), film, M)  # fmt: skip
+    stats["nonfinite"] += film.nonfinite
+    return film.data, stats
+
+
+def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
+               n_mutations: int, film: Film, M: int, final: dict[str, Any] | None = None,
+               start_paths: Paths | None = None) -> dict[str, float]:  # fmt: skip
+    """Advance path-space chains (n,) in lockstep, splatting into film.
+
+    ``final``, if given, receives the last state ("X": Paths, "m": Measure);
+    ``start_paths`` (tests) replaces the bootstrap's start paths."""
+    opts = s.options or {}
+    probs = mutation_weights(s)
+    cdf = np.cumsum(probs)
+    r1, r2 = mp.lens_radii(ctx, opts.get("mlt_lens_r1"), opts.get("mlt_lens_r2"))
+    th1 = float(opts.get("mlt_caustic_theta1", 1e-4))
+    th2 = float(opts.get("mlt_caustic_theta2", 0.1))
+    mth1 = float(opts.get("mlt_multichain_theta1", th1))
+    mth2 = float(opts.get("mlt_multichain_theta2", th2))
+    keys = stream_keys(s.seed, DOMAIN_CHAIN, chains)
+    D = 2 + max(mm.bidir_dims(M), mm.lens_subpath_dims(M), mp.multichain_dims(M))
+    # ---- chain state --------------------------------------------------------------
+    X = start_paths_of(ctx, s, start, M) if start_paths is None else start_paths.copy()
+    mx = measure(ctx, X)
+    # -------------------------------------------------------------------------------
+    counts: dict[str, float] = {"mutations": 0.0, "accepted": 0.0, "nonfinite": 0.0,
+                                "zero_start": float(np.sum(mx.lum <= 0))}  # fmt: skip
+    for k in MUTATIONS:
+        counts[f"{k}_proposed"] = 0.0
+        counts[f"{k}_accepted"] = 0.0
+    n = chains.size
+    for step in range(n_mutations):
+        u = uniforms(keys, step, D)
+        kind = np.minimum(np.searchsorted(cdf, u[:, 0] * cdf[-1], side="right"), len(cdf) - 1)
+        Y = X.copy()
+        my = _rows_measure(mx, np.arange(n))
+        my.F = np.zeros_like(mx.F)
+        my.pixel = np.full(n, -1, np.int64)
+        ratio = np.zeros(n)
+        ok = np.zeros(n, bool)
+        for ki, name in enumerate(MUTATIONS):
+            idx = np.nonzero(kind == ki)[0]
+            if idx.size == 0 or probs[ki] == 0:
+                continue
+            Xs, ms, Us = X.rows(idx), _rows_measure(mx, idx), u[idx, 2:]
+            if name == "bidir":
+                prop = mm.bidirectional(ctx, Xs, ms, Us, M)
+            elif name == "lens_subpath":
+                prop = mm.lens_subpath(ctx, Xs, ms, Us, M)
+            elif name == "lens":
+                prop = mp.lens(ctx, Xs, ms, Us, r1, r2)
+            elif name == "caustic":
+                prop = mp.caustic(ctx, Xs, ms, Us, th1, th2)
+            elif name == "multichain":
+                prop = mp.multichain(ctx, Xs, ms, Us, r1, r2, mth1, mth2)
+            else:
+                continue
+            Y.assign(idx, prop.Y)
+            _merge_measure(my, idx, prop.my)
+            ratio[idx], ok[idx] = prop.ratio, prop.ok
+            counts[f"{name}_proposed"] += float(idx.size)
+        I_x = mx.lum
+        I_y = np.where(ok, my.lum, 0.0)
+        bad = ~np.isfinite(I_y) | ~np.isfinite(ratio)
+        counts["nonfinite"] += float(np.count_nonzero(bad))
+        I_y = np.where(bad, 0.0, I_y)
+        ratio = np.where(bad, 0.0, ratio)
+        num = I_y * ratio
+        a = np.where(I_x > 0, np.minimum(1.0, num / np.where(I_x > 0, I_x, 1.0)), 1.0)
+        a = np.where(ok & (num > 0), a, 0.0)
+        a = np.where(np.isfinite(a), a, 0.0)
+        wy = np.where(I_y > 0, a / np.where(I_y > 0, I_y, 1.0), 0.0)
+        wx = np.where(I_x > 0, (1.0 - a) / np.where(I_x > 0, I_x, 1.0), 0.0)
+        sy = (my.pixel >= 0) & (wy > 0)
+        sx = (mx.pixel >= 0) & (wx > 0)
+        film.add(my.pixel[sy], my.F[sy] * wy[sy, None])
+        film.add(mx.pixel[sx], mx.F[sx] * wx[sx, None])
+        acc = u[:, 1] < a
+        ia = np.nonzero(acc)[0]
+        if ia.size:
+            X.assign(ia, Y.rows(ia))
+            _merge_measure(mx, ia, _rows_measure(my, ia))
+        counts["mutations"] += float(n)
+        counts["accepted"] += float(ia.size)
+        for ki, name in enumerate(MUTATIONS):
+            counts[f"{name}_accepted"] += float(np.count_nonzero(acc & (kind == ki)))
+    if final is not None:
+        final["X"], final["m"] = X, mx
+    return counts
