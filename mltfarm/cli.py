@@ -56,6 +56,12 @@ def _render_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--width", type=int)
     g.add_argument("--height", type=int)
     g.add_argument("--max-depth", dest="max_depth", type=int)
+    for m in ("lens-perturbation", "caustic-perturbation", "multichain-perturbation",
+              "lens-subpath-mutation"):  # fmt: skip
+        g.add_argument(f"--no-{m}", action="store_true", help=f"mlt: switch the {m} off")
+    g.add_argument("--kelemen-weights", action="store_true",
+                   help="pssmlt/mmlt: Kelemen's large-step weighting")  # fmt: skip
+    g.add_argument("--sigma", type=float, help="Gaussian small steps of this size (pbrt-v4)")
 
 
 def _farm_flags(p: argparse.ArgumentParser, redis_required: bool = False) -> None:
@@ -123,8 +129,28 @@ def build_parser() -> argparse.ArgumentParser:
 def _params(args: argparse.Namespace):
     from mltfarm.services.jobs import RenderParams
 
-    given = {k: getattr(args, k) for k in RENDER_FLAGS if getattr(args, k, None) is not None}
+    given: dict[str, Any] = {
+        k: getattr(args, k) for k in RENDER_FLAGS if getattr(args, k, None) is not None
+    }
+    off = {name: 0.0 for flag, name in _MUTATION_FLAGS if getattr(args, flag, False)}
+    options: dict[str, Any] = {}
+    if off:
+        options["mutations"] = off
+    if getattr(args, "kelemen_weights", False):
+        options["kelemen_weights"] = True
+    if getattr(args, "sigma", None) is not None:
+        options["sigma"] = args.sigma
+    if options:
+        given["options"] = options
     return RenderParams.model_validate(given)
+
+
+_MUTATION_FLAGS = (
+    ("no_lens_perturbation", "lens"),
+    ("no_caustic_perturbation", "caustic"),
+    ("no_multichain_perturbation", "multichain"),
+    ("no_lens_subpath_mutation", "lens_subpath"),
+)
 
 
 def _settings(args: argparse.Namespace, **extra: Any):

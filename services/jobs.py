@@ -62,6 +62,35 @@ def parse_task_id(tid: str) -> tuple[str, int]:
     return tid[0], int(tid[1:])
 
 
+MUTATIONS = ("bidir", "lens", "caustic", "multichain", "lens_subpath")
+
+
+class MltOptions(BaseModel):
+    """Metropolis options (RenderSettings.options in the kernel)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mutations: dict[Literal["bidir", "lens", "caustic", "multichain", "lens_subpath"], float] | None = (
+        Field(None, description="mlt: relative probability of each mutation; 0 switches it off")
+    )
+    kelemen_weights: bool = Field(False, description="pssmlt/mmlt: Kelemen's large-step weights")
+    sigma: float | None = Field(None, gt=0, lt=1, description="Gaussian small steps (pbrt-v4)")
+
+    def to_kernel(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if self.mutations is not None:
+            if self.mutations.get("bidir", 1.0) <= 0:
+                raise ValueError("the bidirectional mutation keeps the chain ergodic: keep it on")
+            if any(v < 0 for v in self.mutations.values()):
+                raise ValueError("mutation probabilities must be non-negative")
+            out["mlt_mutations"] = dict(self.mutations)
+        if self.kelemen_weights:
+            out["kelemen_weights"] = True
+        if self.sigma is not None:
+            out["sigma"] = self.sigma
+        return out
+
+
 class RenderParams(BaseModel):
     """Render settings as users give them (API body, CLI flags); hard bounds only.
 
@@ -74,7 +103,7 @@ class RenderParams(BaseModel):
     integrator: Literal["pt", "bdpt", "pssmlt", "mmlt", "mlt"] = "pt"
     spp: int = Field(16, ge=1, le=1 << 24, description="pt/bdpt samples per pixel")
     mpp: float = Field(16.0, gt=0, le=1e7, description="MLT mutations per pixel")
-    chains: int = Field(256, ge=1, le=1 << 24, description="MLT chains")
+    chains: int = Field(2048, ge=1, le=1 << 24, description="MLT chains")
     bootstrap: int = Field(100_000, ge=1, le=1 << 30, description="MLT bootstrap samples")
     p_large: float = Field(0.3, ge=0.0, le=1.0)
     seed: int = Field(0, ge=0, le=2**63 - 1)
@@ -82,9 +111,12 @@ class RenderParams(BaseModel):
     width: int | None = Field(None, ge=1, le=65536)
     height: int | None = Field(None, ge=1, le=65536)
     time_budget: float | None = Field(None, gt=0, description="seconds; None = full plan")
+    options: MltOptions = MltOptions()
 
     def to_settings_dict(self) -> dict[str, Any]:
-        return self.model_dump()
+        d = self.model_dump(exclude={"options"})
+        d["options"] = self.options.to_kernel()
+        return d
 
 
 class LimitError(ValueError):

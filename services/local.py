@@ -32,11 +32,19 @@ class LocalResult:
     counts: dict[str, float] = field(default_factory=dict)
 
 
-def prepare(kernel, source: str | Path, params: RenderParams, fs: FarmSettings):
-    """Load the scene, check limits, and build kernel settings and the plan."""
+def prepare(kernel, source: str | Path, params: RenderParams, fs: FarmSettings,
+            workers: int | None = None):  # fmt: skip
+    """Load the scene, check limits, and build kernel settings and the plan.
+
+    With a time budget and neither spp nor mpp given, the kernel sizes the job to
+    the budget on this machine (``fit_to_time``); the deadline stays as a guard.
+    """
     scene = kernel.load_job_scene(source)
     check_limits(params, scene.width, scene.height, fs)
     s = kernel.RenderSettings.from_dict(params.to_settings_dict())
+    fit = getattr(kernel, "fit_to_time", None)
+    if params.time_budget and fit and not ({"spp", "mpp"} & params.model_fields_set):
+        s = fit(scene, s, params.time_budget, workers or os.cpu_count() or 1)
     return scene, s, kernel.plan(scene, s)
 
 
@@ -57,7 +65,7 @@ def render_local(
     fs = settings or FarmSettings()
     kernel = load_kernel(fs.kernel_module)
     t0 = time.perf_counter()
-    scene, s, plan = prepare(kernel, source, params, fs)
+    scene, s, plan = prepare(kernel, source, params, fs, workers)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".mltfarm-", dir=out.parent))

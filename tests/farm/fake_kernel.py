@@ -37,6 +37,7 @@ class RenderSettings:
     width: int | None = None
     height: int | None = None
     time_budget: float | None = None
+    options: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
