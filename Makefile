@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 PYTHON ?= python3
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-slow test-stress test-ci-extra lint format typecheck bench clean
+.PHONY: venv demo test test-slow test-stress test-ci-extra lint format typecheck bench bench-quick clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -44,6 +44,13 @@ format: $(STAMP)
 
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy services worker api mltfarm
+
+## Benchmarks: `make bench` (full) or `make bench-quick` (about 5 minutes).
+bench: $(STAMP)
+	$(VENV)/bin/mltfarm bench --out docs/benchmarks/full
+
+bench-quick: $(STAMP)
+	$(VENV)/bin/mltfarm bench --quick --out out/bench-quick
 
 clean:
 	rm -rf out .pytest_cache

@@ -32,7 +32,7 @@ def error_vs_time(rows: list[dict[str, Any]], scene: str, out: Path,
             fit = metrics.fit_slope(t, e)
             ax.loglog(t, e, "o-" if j == 0 else "s--", color=COLORS.get(integ, "k"),
                       alpha=1.0 if j == 0 else 0.6,
-                      label=f"{integ} seed {seed} (slope {fit.slope:+.2f})")  # fmt: skip
+                      label=f"{integ} seed {int(seed)} (time slope {fit.slope:+.2f})")  # fmt: skip
     ts = np.array([r["seconds"] for r in sel], dtype=float)
     es = np.array([r[key] for r in sel], dtype=float)
     if ts.size:

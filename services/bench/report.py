@@ -178,7 +178,8 @@ def _ratios(sel: list[dict[str, Any]]) -> list[str]:
         v = [r["relmse_corrected"] for r in sel if r["integrator"] == integ and r["budget"] == b]
         return sum(v) / len(v) if v else float("nan")
 
-    out = ["Equal-time relMSE ratios (corr., mean over seeds):", "",
+    out = ["Equal-budget relMSE ratios (corr., mean over seeds; equal budget, not measured "
+           "wall time):", "",
            "| integrator | " + " | ".join(f"{b:g} s vs {x}" for b in budgets for x in base) + " |",
            "|---|" + "---|" * (len(budgets) * len(base))]  # fmt: skip
     for integ in integs:
