@@ -142,7 +142,8 @@ def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, s: np.ndarray, t: np
         dist = np.linalg.norm(w, axis=1)
         wi = w / np.maximum(dist, 1e-300)[:, None]
         px, py, inside = ctx.camera.raster_of_direction(-wi)
-        cos_cam = np.maximum(-wi @ ctx.camera.forward, 1e-300)
+        # Directions outside the image have no importance; keep them finite.
+        cos_cam = np.where(inside, -wi @ ctx.camera.forward, 1.0)
         We = ctx.camera.importance(-wi)
         pdf = dist**2 / cos_cam
         f = _f(ctx, qs["mid"][ct], qs["ns"][ct], qs["ng"][ct], qs["wo"][ct], wi, IMPORTANCE)

@@ -182,7 +182,8 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
             "max_depth)"
         )
     bucket = _bucket(s, np.arange(w.size), M)
-    b_sum = np.bincount(bucket, weights=est, minlength=M + 1)
+    # Pairwise sums per bucket (np.sum), not bincount's running sum: 1e-16 not 1e-11.
+    b_sum = np.array([est[bucket == d].sum() for d in range(M + 1)])
     b_n = np.bincount(bucket, minlength=M + 1).astype(np.float64)
     direct = float(sum(p.direct for p in parts))
     table = AliasTable(w)

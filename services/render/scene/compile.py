@@ -66,7 +66,7 @@ def compile_scene(desc: SceneDescription, base_dir: Path | None = None) -> Compi
         light_id = -1
         if shape.emission is not None and max(shape.emission) > 0:
             light_id = len(area_lights)
-            area_lights.append((len(F), np.array(shape.emission, dtype=np.float64)))
+            area_lights.append((si, np.array(shape.emission, dtype=np.float64)))
         V.append(v)
         F.append(f.astype(np.int64) + nv)
         N.append(n)
@@ -197,13 +197,13 @@ def _light_table(
     e_tris: list[np.ndarray] = []
     e_cdf: list[np.ndarray] = []
     offset = 0
-    for li, (_, radiance) in enumerate(area_lights):
+    for li, (shape_index, radiance) in enumerate(area_lights):
         tris = np.nonzero(tri_light == li)[0]
         p = vertices[indices[tris]]
         areas = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
         total = float(areas.sum())
         if total <= 0:
-            raise SceneError(f"area light {li} has zero area")
+            raise SceneError(f"shapes[{shape_index}] emits light but has zero area")
         rows.append(dict(kind=LIGHT_AREA, radiance=radiance, tri_offset=offset,
                          tri_count=len(tris), area=total,
                          power=float(LUMINANCE @ radiance) * total * math.pi))  # fmt: skip
