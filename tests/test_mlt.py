@@ -1,0 +1,294 @@
+"""BDPT and the Metropolis integrators against the path tracer, and farm determinism.
+
+Statistics (helpers in ``mlt_helpers``): every configuration is rendered K times with
+different seeds; the image mean luminance and the 8 x 8 grid of block means (per RGB
+channel, 192 cells) are compared with Welch's t test, sigma measured from the runs.
+
+* BDPT vs PT: all 193 cells at an overall 1 % level, Sidak-corrected.
+* pssmlt / mmlt vs the PT (or BDPT) reference: the image mean within 1 %, and every
+  block within "4 sigma": |t| below the Student-t quantile whose tail equals a 4-sigma
+  normal deviation (with sigma from 8 runs, |t| < 4 itself would fail 1 block in 200).
+
+``egg`` has only a spot light and a glass egg: paths light -> glass -> ... -> diffuse
+-> camera (the caustic, most of the egg's light) cannot be sampled by a path tracer
+(a delta light can only be reached by next-event estimation, which a glass vertex
+cannot do). PT and BDPT are therefore compared on ``egg`` at max_depth 2, where no
+such path exists, and on ``egg`` with a diffuse egg at depth 4 and 6; the Metropolis
+integrators are compared with BDPT on the real egg.
+
+Run with ``-s`` to see the numbers.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+
+import mlt_helpers as mh
+import numpy as np
+import pytest
+from mltfarm.services.render import kernel
+from mltfarm.services.render.integrators import mlt_common
+from mltfarm.services.render.scene.model import (
+    Conductor,
+    ConstantLight,
+    Diffuse,
+    PointLight,
+    RoughConductor,
+)
+
+SMALL = dict(width=32, height=32, max_depth=4)
+K = 8
+K_REF = 16  # PT reference runs: the reference's own error must stay well below 1 %
+SEEDS = {"pt": range(1, 51), "bdpt": range(101, 151),
+         "mmlt": range(201, 251), "pssmlt": range(301, 351)}  # fmt: skip
+PT = dict(spp=64)
+BDPT = dict(spp=16)
+MLT = dict(mpp=16, chains=1024, bootstrap=20_000)
+PSSMLT = dict(mpp=8, chains=1024, bootstrap=20_000)
+
+
+def _cornell() -> object:
+    return mh.description("cornell")
+
+
+GRAY = Diffuse(reflectance=(0.7, 0.7, 0.7))
+mh.register("egg-diffuse", lambda: mh.with_material(mh.description("egg"), "glass", GRAY))
+mh.register("cornell-glossy", lambda: mh.with_material(
+    mh.with_material(_cornell(), "red", RoughConductor(alpha=0.2, distribution="ggx")),
+    "green", Conductor()))  # fmt: skip
+
+
+def _cornell_point():
+    d = _cornell()
+    shapes = [s.model_copy(update={"emission": None}) for s in d.shapes]
+    light = PointLight(position=(0.0, 0.8, 0.2), intensity=(5.0, 4.0, 3.0))
+    return d.model_copy(update={"shapes": shapes, "lights": [light]})
+
+
+mh.register("cornell-point", _cornell_point)
+mh.register("cornell-env", lambda: _cornell().model_copy(
+    update={"lights": [ConstantLight(radiance=(0.5, 0.5, 0.5))]}))  # fmt: skip
+
+
+def runs(key: str, integrator: str, k: int = K, seed0: int = 0, **kw) -> np.ndarray:
+    seeds = [sd + seed0 for sd in list(SEEDS[integrator])[:k]]
+    return mh.runs(key, integrator, seeds, **kw)
+
+
+# -- BDPT agrees with PT -------------------------------------------------------------------
+def check_bdpt_vs_pt(key, size, pt=PT, bdpt=BDPT, k=K):
+    ref = runs(key, "pt", K_REF if pt is PT else k, **size, **pt)
+    test = runs(key, "bdpt", k, **size, **bdpt)
+    ag = mh.agreement(test, ref)
+    print("\n" + ag.summary(f"bdpt vs pt on {key} {size}"))
+    assert np.all(np.isfinite(test))
+    mh.assert_sidak(ag)
+
+
+@pytest.mark.parametrize("key, size", [
+    ("cornell", SMALL),
+    ("egg", dict(width=32, height=32, max_depth=2)),
+])  # fmt: skip
+def test_bdpt_agrees_with_pt(key, size):
+    check_bdpt_vs_pt(key, size)
+
+
+CI = pytest.mark.ci
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key, size", [
+    ("cornell", dict(width=64, height=64, max_depth=8)),
+    pytest.param("egg-diffuse", dict(width=32, height=32, max_depth=4), marks=CI),
+    ("egg-diffuse", dict(width=32, height=32, max_depth=6)),
+    ("cornell-glossy", dict(width=32, height=32, max_depth=5)),
+    ("cornell-point", dict(width=32, height=32, max_depth=4)),
+    ("door", dict(width=48, height=32, max_depth=6)),
+    ("pool", dict(width=48, height=32, max_depth=5)),
+])  # fmt: skip
+def test_bdpt_agrees_with_pt_slow(key, size):
+    big = size["width"] * size["height"] > 2048
+    check_bdpt_vs_pt(key, size, pt=dict(spp=64 if big else 128), bdpt=dict(spp=16 if big else 32))
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_bdpt_renders_the_egg_caustic_that_pt_cannot():
+    """Why egg is compared at depth 2: at depth 4 BDPT (light tracing, t = 1) finds the
+    caustic of the spot light through the glass, PT does not."""
+    size = dict(width=32, height=32, max_depth=4)
+    ag = mh.agreement(runs("egg", "bdpt", **size, **BDPT), runs("egg", "pt", **size, **PT))
+    print("\n" + ag.summary("bdpt vs pt on egg, depth 4"))
+    assert ag.rel_mean > 0.1 and ag.mean.z.item() > 10
+
+
+def test_bidirectional_integrators_refuse_environment_lights_or_render_them():
+    """BDPT/MLT had no infinite-light vertices: a constant environment came out black
+    (BDPT: 0.036 instead of PT's 0.88 on a test scene). Now plan() refuses it with a
+    clear error; should support arrive, the image must match PT instead."""
+    size = dict(width=32, height=32, max_depth=3)
+    cs = mh.scene("cornell-env")
+    for integ in ("bdpt", "mmlt", "pssmlt"):
+        s = kernel.RenderSettings(integrator=integ, spp=8, mpp=8, chains=1024,
+                                  bootstrap=8192, seed=1, **size)  # fmt: skip
+        try:
+            kernel.plan(cs, s)
+        except ValueError as e:
+            assert "environment" in str(e)
+            continue
+        ref = mh.runs("cornell-env", "pt", range(1, 5), spp=64, **size)
+        kw = dict(spp=16) if integ == "bdpt" else dict(mpp=16, chains=1024, bootstrap=20000)
+        test = mh.runs("cornell-env", integ, range(11, 15), **kw, **size)
+        mh.assert_sidak(mh.agreement(test, ref))
+
+
+# -- pssmlt and mmlt converge to the reference ----------------------------------------------
+def check_mlt(key, integrator, size, ref_integrator="pt", ref_kw=PT, mlt_kw=MLT, k=K,
+              mean_tol=0.01):  # fmt: skip
+    ref = runs(key, ref_integrator, K_REF if ref_kw is PT else k, **size, **ref_kw)
+    test = runs(key, integrator, k, **size, **mlt_kw)
+    ag = mh.agreement(test, ref)
+    r = mh.render(key, integrator, seed=list(SEEDS[integrator])[0], **size, **mlt_kw)
+    c = r.counts
+    w, h = size["width"], size["height"]
+    print("\n" + ag.summary(f"{integrator} vs {ref_integrator} on {key} {size} {mlt_kw}"))
+    m = c["mutations"]
+    print(f"   b={r.norm.b:.6g} acceptance={c['accepted'] / m:.3f} "
+          f"large steps={c['large_steps'] / m:.3f} nonfinite={c['nonfinite']:.0f}")  # fmt: skip
+    assert np.all(np.isfinite(test))
+    n_chains = mlt_kw["chains"]
+    per_chain = int(np.ceil(mlt_kw["mpp"] * w * h / n_chains))
+    assert c["mutations"] == n_chains * per_chain
+    if mean_tol is not None:
+        # The 1 % criterion only means something if the runs resolve 1 %.
+        assert ag.rel_se < mean_tol / 2, f"runs too noisy for a {mean_tol:.0%} test"
+        assert abs(ag.rel_mean) < mean_tol, ag.summary(integrator)
+    mh.assert_k_sigma(ag.mean)
+    mh.assert_k_sigma(ag.blocks)
+
+
+@pytest.mark.parametrize("integrator", ["mmlt", "pssmlt"])
+def test_mlt_converges_to_pt(integrator):
+    # pssmlt costs ~4x more per mutation (every strategy): half the mutations.
+    check_mlt("cornell", integrator, SMALL, mlt_kw=MLT if integrator == "mmlt" else PSSMLT)
+
+
+def test_mmlt_gaussian_small_steps_converge_to_pt():
+    check_mlt("cornell", "mmlt", SMALL, mlt_kw=dict(MLT, options={"sigma": 0.01}))
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "mlt_common.run_chains: with options['kelemen_weights'] the weights "
+    "(a + large) / (I + p_large * b) use the job's total b, but an mmlt chain lives at "
+    "one path length d, and Kelemen's combination is unbiased only with that chain's own "
+    "normalization b_d (its target's integral): mmlt comes out ~12% dark on cornell"))  # fmt: skip
+def test_mmlt_kelemen_weights_converge_to_pt():
+    check_mlt("cornell", "mmlt", SMALL, k=4, mlt_kw=dict(MLT, options={"kelemen_weights": True}))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key, integrator, size, ref, k", [
+    ("cornell", "mmlt", dict(width=64, height=64, max_depth=6), "pt", 8),
+    ("cornell", "pssmlt", dict(width=64, height=64, max_depth=6), "pt", 8),
+    pytest.param("egg", "mmlt", dict(width=32, height=32, max_depth=5), "bdpt", 12, marks=CI),
+    ("egg", "pssmlt", dict(width=32, height=32, max_depth=5), "bdpt", 8),
+])  # fmt: skip
+def test_mlt_converges_slow(key, integrator, size, ref, k):
+    ref_kw = dict(spp=128) if ref == "pt" else dict(spp=32)
+    # Fewer, longer chains (64-256 mutations): with 16 mutations per chain, dark blocks
+    # that only rare paths reach have heavy-tailed run means (egg: a corner block 3.7x
+    # too dark in 12 runs, z = -6.0), which a t test on a few runs cannot handle.
+    mlt_kw = dict(mpp=32, chains=512, bootstrap=100_000)
+    check_mlt(key, integrator, size, ref_integrator=ref, ref_kw=ref_kw, mlt_kw=mlt_kw, k=k)
+
+
+@pytest.mark.slow
+def test_mmlt_converges_on_door():
+    """door's light arrives through a slit: with 2048 chains of 24 mutations, a block
+    lit at depths 5-6 is 0 in 9 of 48 runs and its run means are far from normal
+    (48 runs: mean 0.0243 +- 0.0044 against PT's 0.0251, but median 0.011), so a
+    Welch test on 8 runs fails. Longer chains (384 mutations) fix the statistics."""
+    size = dict(width=48, height=32, max_depth=6)
+    mlt_kw = dict(mpp=64, chains=256, bootstrap=40_000)
+    # door's image mean is only known to ~2 % at this budget (12 runs each side: PT
+    # 1.4 %, mmlt 1.7 %): the mean is tested at 4 sigma, not against 1 %.
+    check_mlt("door", "mmlt", size, ref_kw=dict(spp=128), mlt_kw=mlt_kw, k=12, mean_tol=None)
+
+
+@pytest.mark.slow
+def test_pssmlt_kelemen_weights_converge():
+    check_mlt("cornell", "pssmlt", SMALL, mlt_kw=dict(PSSMLT, options={"kelemen_weights": True}))
+
+
+# -- the chain loop samples its target (synthetic contribution) -----------------------------
+@pytest.mark.parametrize("cfg", [
+    dict(p_large=0.3), dict(p_large=0.0), dict(p_large=1.0),
+    dict(p_large=0.3, sigma=0.01), dict(p_large=0.3, kelemen_weights=True),
+], ids=["default", "small-only", "large-only", "gaussian", "kelemen-weights"])  # fmt: skip
+def test_chains_sample_a_known_target(cfg):
+    """run_chains on g(x) = (1 + 4 x0) (1 or 1/4 by x1), zero in one pixel: the film of
+    8 pixels converges to g's integral over each pixel (Metropolis-Hastings with the
+    symmetric proposal, backup/restore on rejection, expected-value splats)."""
+    exact = mh.fake_pixel_integrals()
+    res = [mh.run_fake_chains(seed, n_mut=48, **cfg) for seed in range(1, 13)]
+    f = np.stack([r[0] for r in res])
+    m, se = f.mean(axis=0), f.std(axis=0, ddof=1) / np.sqrt(len(f))
+    live = exact > 0
+    z = (m[live] - exact[live]) / se[live]
+    c = res[0][1]
+    print(f"\n{cfg}: z per pixel {np.round(z, 2)}, acceptance {c['accepted'] / c['mutations']:.3f}")
+    assert np.all(f[:, ~live] == 0.0)  # never a splat where the target is zero
+    assert np.all(np.abs(z) < mh.t_limit(mh.sidak(1e-3, 5 * 7), len(f) - 1))
+    assert c["nonfinite"] == 0
+    total = c["mutations"]
+    assert total == 4096 * 48
+    p = cfg["p_large"]
+    if 0 < p < 1:
+        assert abs(c["large_steps"] - p * total) < 5 * np.sqrt(total * p * (1 - p))
+    else:
+        assert c["large_steps"] == p * total
+
+
+# -- determinism across processes and unit orders -------------------------------------------
+MP = dict(width=32, height=32, max_depth=4, mpp=6, bootstrap=2 * 4096 + 100, seed=7)
+
+
+def test_units_in_any_order_and_in_two_processes_give_a_bitwise_identical_image():
+    results = {}
+    ctx = mp.get_context("spawn")
+    with cf.ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
+        for integ in ("mmlt", "pssmlt"):
+            cs = mh.scene("cornell")
+            chains = 3 * mlt_common.CHAINS_PER_UNIT + 100
+            s = kernel.RenderSettings(integrator=integ, chains=chains, **MP)
+            pl = kernel.plan(cs, s)
+            assert pl.n_units >= 4 and len(pl.bootstrap_ranges) >= 3
+            canonical = mh.run_pipeline(cs, s)
+            order = [2, 0, *range(3, pl.n_units), 1]
+            by_unit = {u: kernel.run_unit(cs, s, u, canonical.norm) for u in order}
+            tot = kernel.merge_films([by_unit[u] for u in range(pl.n_units)])
+            shuffled = mh.Render(*kernel.assemble(cs, s, tot, canonical.norm, pl.n_units),
+                                tot.counts, tot.film, canonical.norm)  # fmt: skip
+            # The farm: bootstrap parts and units on two worker processes, as bytes.
+            sd = s.to_dict()
+            boot = [pool.submit(mh.mp_bootstrap, "cornell", sd, a, b)
+                    for a, b in reversed(pl.bootstrap_ranges)]  # fmt: skip
+            parts = [kernel.BootstrapPart.from_bytes(f.result()) for f in boot]
+            norm = kernel.finish_bootstrap(cs, s, parts)
+            futs = {u: pool.submit(mh.mp_unit, "cornell", sd, u, norm.to_bytes())
+                    for u in reversed(range(pl.n_units))}  # fmt: skip
+            units = [kernel.UnitResult.from_bytes(futs[u].result()) for u in range(pl.n_units)]
+            tot = kernel.merge_films(units)
+            img, meta = kernel.assemble(cs, s, tot, norm, pl.n_units)
+            assert norm.b == canonical.norm.b
+            assert norm.chain_start.tobytes() == canonical.norm.chain_start.tobytes()
+            for other_img, other_film in ((shuffled.img, shuffled.film), (img, tot.film)):
+                assert other_film.tobytes() == canonical.film.tobytes()
+                assert other_img.tobytes() == canonical.img.tobytes()
+            assert meta == canonical.meta
+            results[integ] = canonical
+    print(
+        f"\nmmlt image mean {results['mmlt'].img.mean():.6g}, "
+        f"pssmlt {results['pssmlt'].img.mean():.6g}: bitwise equal across orders/processes"
+    )
