@@ -101,7 +101,9 @@ class Intake:
                 check_limits(params, scene.width, scene.height, self.fs)
             except LimitError as e:
                 raise InputError(422, str(e)) from e
-            settings = params.model_dump(exclude={"priority", "scene"})
+            settings = params.to_settings_dict()
+            for key in ("priority", "scene"):  # job fields, not render settings
+                settings.pop(key, None)
             try:
                 s = self.kernel.RenderSettings.from_dict(settings)
                 plan = self.kernel.plan(scene, s)

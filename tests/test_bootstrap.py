@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import random
 
 import mlt_helpers as mh
@@ -76,7 +77,8 @@ def test_bootstrap_part_survives_serialization_bitwise():
     back = kernel.BootstrapPart.from_bytes(part.to_bytes())
     assert back.start == part.start and back.direct == part.direct
     assert back.weights.tobytes() == part.weights.tobytes()
-    norm = kernel.finish_bootstrap(cs, s, [kernel.run_bootstrap(cs, s, 0, BLOCK)])
+    s1 = dataclasses.replace(s, bootstrap=BLOCK)  # one part that tiles the whole bootstrap
+    norm = kernel.finish_bootstrap(cs, s1, [kernel.run_bootstrap(cs, s1, 0, BLOCK)])
     nb = kernel.Normalization.from_bytes(norm.to_bytes())
     assert nb.b == norm.b and nb.chain_start.tobytes() == norm.chain_start.tobytes()
 
@@ -98,10 +100,6 @@ def test_plan_bootstrap_ranges_tile_the_bootstrap(n_boot):
     assert all(b == a2 for (_, b), (a2, _) in zip(r[:-1], r[1:], strict=True))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "mlt_common.finish_bootstrap concatenates whatever parts it gets (sorted by start) "
-    "without checking that they tile [0, settings.bootstrap): a lost or duplicated part "
-    "silently changes b and maps chain_start onto the wrong bootstrap samples"))  # fmt: skip
 @pytest.mark.parametrize("defect", ["missing", "duplicate", "overlap"])
 def test_finish_bootstrap_rejects_parts_that_do_not_tile(defect):
     cs = mh.scene("cornell")

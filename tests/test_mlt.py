@@ -178,11 +178,6 @@ def test_mmlt_gaussian_small_steps_converge_to_pt():
     check_mlt("cornell", "mmlt", SMALL, mlt_kw=dict(MLT, options={"sigma": 0.01}))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "mlt_common.run_chains: with options['kelemen_weights'] the weights "
-    "(a + large) / (I + p_large * b) use the job's total b, but an mmlt chain lives at "
-    "one path length d, and Kelemen's combination is unbiased only with that chain's own "
-    "normalization b_d (its target's integral): mmlt comes out ~12% dark on cornell"))  # fmt: skip
 def test_mmlt_kelemen_weights_converge_to_pt():
     check_mlt("cornell", "mmlt", SMALL, k=4, mlt_kw=dict(MLT, options={"kelemen_weights": True}))
 

@@ -336,21 +336,12 @@ def test_unbiased_integrators_render_such_scenes_black(key, integrator):
     assert r.img.max() == 0.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a scene with no emitter at all crashes with AssertionError('sample_le on a scene "
-    "without lights') in lights.py sample_le, called unconditionally by "
-    "subpath.light_subpaths (from mmlt.bootstrap_contribution / bdpt.contributions), "
-    "instead of raising NoLightError"))  # fmt: skip
 @pytest.mark.parametrize("integrator", ["mmlt", "pssmlt"])
 def test_scene_without_any_emitter_raises_no_light_error(integrator):
     with pytest.raises(kernel.NoLightError):
         mh.run_pipeline(mh.scene("dark"), mlt_settings(integrator, width=16, height=16))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bdpt on a scene with no emitter crashes in lights.sample_le (AssertionError) "
-    "instead of rendering black like pt: bdpt.contributions builds light subpaths "
-    "before checking dead_strategies()['s>=1']"))  # fmt: skip
 def test_bdpt_renders_a_scene_without_emitters_black():
     r = mh.run_pipeline(mh.scene("dark"), kernel.RenderSettings(integrator="bdpt", spp=2, seed=1,
                                                               **TINY))  # fmt: skip

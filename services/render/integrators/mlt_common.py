@@ -172,6 +172,7 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
     from ..kernel import Normalization, NoLightError
 
     parts = sorted(parts, key=lambda p: p.start)
+    _check_tiling(parts, int(s.bootstrap))
     w = np.concatenate([np.asarray(p.weights, dtype=np.float64) for p in parts])
     est = np.concatenate([np.asarray(p.estimates, dtype=np.float64) for p in parts])
     _, _, M = s.resolved(scene)
@@ -194,6 +195,29 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
     return Normalization(b=normalization_b(direct, b_sum, b_n), chain_start=start,
                          chain_depth=chain_depth.astype(np.int64), direct=direct,
                          b_sum=b_sum, b_n=b_n)  # fmt: skip
+
+
+def _check_tiling(parts: list[Any], n: int) -> None:
+    """The parts must cover [0, n) exactly once, or b and the chain starts are wrong."""
+    at = 0
+    for p in parts:
+        if p.start != at:
+            raise ValueError(f"bootstrap parts do not tile [0, {n}): a part starts at "
+                             f"{p.start}, expected {at}")  # fmt: skip
+        at += len(p.weights)
+    if at != n:
+        raise ValueError(f"bootstrap parts cover [0, {at}), expected [0, {n})")
+
+
+def chain_b(norm: Any, depth: np.ndarray, integrator: str) -> np.ndarray | float:
+    """The b that Kelemen's weights need for each chain: an mmlt chain keeps one
+    path length d, so its own b_d (the direct-emission grid's share for d = 1)."""
+    if integrator != "mmlt":
+        return float(norm.b)
+    b_n = np.asarray(norm.b_n, dtype=np.float64)
+    b_d = np.asarray(norm.b_sum, dtype=np.float64) / np.where(b_n > 0, b_n, 1.0)
+    b_d[1:2] = float(norm.direct)
+    return b_d[depth]
 
 
 def _bucket(s: Any, index: np.ndarray, M: int) -> np.ndarray:
@@ -220,16 +244,17 @@ def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any) -> tuple[np.ndarra
     w, h, M = s.resolved(ctx.scene)
     chains = np.arange(unit * CHAINS_PER_UNIT, min((unit + 1) * CHAINS_PER_UNIT, s.chains))
     film = Film(w, h)
-    stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains],
-                       np.asarray(norm.chain_depth)[chains], mutations_per_chain(s, w * h),
-                       film, contrib, dims(M), M, b=float(norm.b))  # fmt: skip
+    depth = np.asarray(norm.chain_depth)[chains]
+    stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains], depth,
+                       mutations_per_chain(s, w * h), film, contrib, dims(M), M,
+                       b=chain_b(norm, depth, s.integrator))  # fmt: skip
     stats["nonfinite"] += film.nonfinite
     return film.data, stats
 
 
 def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
                depth: np.ndarray, n_mutations: int, film: Film, contrib: Contribution,
-               D: int, M: int, b: float = 1.0) -> dict[str, float]:  # fmt: skip
+               D: int, M: int, b: float | np.ndarray = 1.0) -> dict[str, float]:  # fmt: skip
     """Advance chains (n,) in lockstep for n_mutations each, splatting into film.
 
     options["kelemen_weights"] switches to Kelemen et al.'s large-step weighting:

@@ -166,6 +166,8 @@ def light_subpaths(ctx: SceneContext, U: np.ndarray, limit: np.ndarray) -> Subpa
     n = U.shape[0]
     K = max(int(limit.max()) if n else 1, 1)
     path = Subpaths.empty(n, K)
+    if ctx.lights.empty:  # no emitter: every light subpath is empty
+        return path
     active = limit > 0
     es = ctx.lights.sample_le(U[:, 0], U[:, 1:3], U[:, 3:5])
     path.kind[:, 0] = LIGHT
