@@ -335,11 +335,9 @@ def fit_to_time(scene: CompiledScene, s: RenderSettings, seconds: float, workers
     t0 = time.perf_counter()
     if s.integrator in ("pt", "bdpt"):
         probe = dataclasses.replace(s, spp=1)
-        total, done = 0, 0.0
+        done = 0.0
         while time.perf_counter() - t0 < probe_seconds and done < n_pix:
-            r = _run_probe(ctx, probe, w, h)
-            total += int(r)
-            done += r
+            done += _run_probe(ctx, probe, w, h)
         rate = done / max(time.perf_counter() - t0, 1e-9)
         spp = max(1, int(rate * seconds * workers / n_pix))
         return dataclasses.replace(s, spp=spp, time_budget=seconds)
