@@ -26,20 +26,6 @@ class SceneContext:
     lights: LightSampler
 
 
-def to_local(n: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """World vectors w (k, 3) into the frame around unit normals n (k, 3)."""
-    s, t = coordinate_system(n)
-    return np.column_stack(
-        [np.einsum("ij,ij->i", w, s), np.einsum("ij,ij->i", w, t), np.einsum("ij,ij->i", w, n)]
-    )
-
-
-def to_world(n: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Local vectors w (k, 3) in the frame around n (k, 3) back to world space."""
-    s, t = coordinate_system(n)
-    return s * w[:, 0:1] + t * w[:, 1:2] + n * w[:, 2:3]
-
-
 class Frame:
     """Shading frames around unit normals n (k, 3), built once and used both ways."""
 
@@ -56,3 +42,14 @@ class Frame:
 
     def to_world(self, w: np.ndarray) -> np.ndarray:
         return self.s * w[:, 0:1] + self.t * w[:, 1:2] + self.n * w[:, 2:3]
+
+
+def to_local(n: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """World vectors w (k, 3) into the frame around unit normals n (k, 3). Build a
+    :class:`Frame` instead when converting more than one vector at the same normals."""
+    return Frame(n).to_local(w)
+
+
+def to_world(n: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Local vectors w (k, 3) in the frame around n (k, 3) back to world space."""
+    return Frame(n).to_world(w)

@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import bsdfs
 from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
-from .common import IMPORTANCE, RADIANCE, SceneContext, to_local
+from .common import IMPORTANCE, RADIANCE, Frame, SceneContext
 from .subpath import LIGHT, SURFACE, Subpaths, convert_density, dot, shading_correction
 
 
@@ -33,7 +33,8 @@ def _unit(w: np.ndarray) -> np.ndarray:
 
 def _f(ctx: SceneContext, mid, ns, ng, wo, wi, mode: int) -> np.ndarray:
     """BSDF value (k, 3) at a surface vertex for world directions wo, wi."""
-    f = bsdfs.eval(ctx.scene.materials, mid, to_local(ns, wo), to_local(ns, wi), mode)
+    frame = Frame(ns)
+    f = bsdfs.eval(ctx.scene.materials, mid, frame.to_local(wo), frame.to_local(wi), mode)
     if mode == IMPORTANCE:
         f = f * shading_correction(ns, ng, wo, wi)[:, None]
     return f
@@ -41,7 +42,8 @@ def _f(ctx: SceneContext, mid, ns, ng, wo, wi, mode: int) -> np.ndarray:
 
 def _pdf(ctx: SceneContext, mid, ns, wo, wi) -> np.ndarray:
     """Solid-angle BSDF pdf (k,) at a surface vertex."""
-    return bsdfs.pdf(ctx.scene.materials, mid, to_local(ns, wo), to_local(ns, wi))
+    frame = Frame(ns)
+    return bsdfs.pdf(ctx.scene.materials, mid, frame.to_local(wo), frame.to_local(wi))
 
 
 def _emission_pdf_dir(ctx: SceneContext, light, n_l, w) -> np.ndarray:

@@ -41,7 +41,7 @@ import numpy as np
 
 from .. import bsdfs
 from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
-from .common import RADIANCE, SceneContext, to_local
+from .common import RADIANCE, Frame, SceneContext, to_local
 from .connect import _emission_pdf_dir
 
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
@@ -145,7 +145,8 @@ class Measure:
 
 
 def _bsdf_pdf(ctx, mid, ns, wo, wi) -> np.ndarray:
-    return bsdfs.pdf(ctx.scene.materials, mid, to_local(ns, wo), to_local(ns, wi))
+    frame = Frame(ns)
+    return bsdfs.pdf(ctx.scene.materials, mid, frame.to_local(wo), frame.to_local(wi))
 
 
 def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
@@ -208,7 +209,8 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
                 idx = rows[ds]
                 wo, wi = w[idx, i], -w[idx, i - 1]
                 ns = P.ns[idx, i]
-                f = bsdfs.eval(mt, P.mid[idx, i], to_local(ns, wo), to_local(ns, wi), RADIANCE)
+                frame = Frame(ns)
+                f = bsdfs.eval(mt, P.mid[idx, i], frame.to_local(wo), frame.to_local(wi), RADIANCE)
                 F[idx] *= f * np.abs(dot(ns, wi))[:, None]
         if np.any(is_cam):
             idx = rows[is_cam]
