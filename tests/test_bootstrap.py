@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from mltfarm.services.render import kernel
 from mltfarm.services.render.film import Film
-from mltfarm.services.render.integrators import mlt_common, pss
+from mltfarm.services.render.integrators import mlt_common, mmlt, pss
 from scipy import stats
 
 BLOCK = mlt_common.BOOTSTRAP_BLOCK
@@ -243,8 +243,18 @@ def test_chain_start_state_depends_only_on_seed_and_bootstrap_index(mmlt_job):
     _, rec = chain_run(cs, s, norm, chains, n_mut=0)
     X0, I0 = rec.calls[0]
     start = norm.chain_start[chains]
-    assert X0.tobytes() == mlt_common.bootstrap_samples(s, start, D, M).tobytes()
-    np.testing.assert_allclose(I0, parts[0].weights[start], rtol=1e-9)
+    depth = 1 + start % M
+    ctx = kernel.context(cs, s)
+    assert X0.tobytes() == mlt_common.start_samples(ctx, s, start, depth, D, M).tobytes()
+    # Only the strategy coordinate differs from the bootstrap sample, and the target
+    # is the redrawn strategy's luminance times the number of strategies.
+    col = D - 4
+    boot = mlt_common.bootstrap_samples(s, start, D, M)
+    np.testing.assert_array_equal(np.delete(X0, col, axis=1), np.delete(boot, col, axis=1))
+    lum = mmlt.strategy_luminance(ctx, boot, depth, M)
+    s_new, _, n_live = mmlt.choose_strategy(depth, X0[:, col], not ctx.lights.has_area)
+    np.testing.assert_allclose(I0, lum[np.arange(start.size), s_new] * n_live, rtol=1e-9)
+    np.testing.assert_allclose(lum.sum(axis=1), parts[0].weights[start], rtol=1e-9)
     assert np.all(I0 > 0)
 
 
@@ -291,3 +301,57 @@ def test_same_seed_gives_bitwise_identical_film(integrator):
     )
     assert not np.array_equal(a.film, c.film)
     assert a.counts["mutations"] == c.counts["mutations"]
+
+
+# -- chain starts: stratified allocation and the strategy redraw ----------------------------
+def test_redraw_strategy_follows_strategy_luminance(mmlt_job):
+    """P(s) = lum_s / sum(lum) for a fixed path (chi2 over 40,000 redraws)."""
+    cs, s, parts, _ = mmlt_job
+    M = SMALL["max_depth"]
+    D = mmlt.dims(M)
+    ctx = kernel.context(cs, s)
+    depth_all = 1 + np.arange(parts[0].weights.size) % M
+    w = np.where(depth_all == M, parts[0].weights, 0.0)
+    i = int(np.argmax(w))  # a bright path of the longest length: M + 1 strategies compete
+    n = 40_000
+    X = np.repeat(mlt_common.bootstrap_samples(s, np.array([i]), D, M), n, axis=0)
+    depth = np.full(n, M)
+    u = np.random.default_rng(5).random((n, 2))
+    Y = mmlt.redraw_strategy(ctx, X, depth, M, u)
+    lum = mmlt.strategy_luminance(ctx, X[:1], depth[:1], M)[0]
+    s_new, _, _ = mmlt.choose_strategy(depth, Y[:, D - 4], not ctx.lights.has_area)
+    counts = np.bincount(s_new, minlength=M + 1)
+    live = lum > 0
+    assert counts[~live].sum() == 0 and live.sum() >= 2
+    expect = lum[live] / lum.sum() * n
+    chi2 = float(((counts[live] - expect) ** 2 / expect).sum())
+    p = float(stats.chi2.sf(chi2, live.sum() - 1))
+    print(f"strategy redraw: chi2={chi2:.1f} on {live.sum() - 1} dof, p={p:.3f}")
+    assert p > 1e-3
+    # everything but the strategy coordinate is untouched
+    np.testing.assert_array_equal(np.delete(Y, D - 4, axis=1), np.delete(X, D - 4, axis=1))
+
+
+def test_stratified_chain_starts_per_length_and_gain(mmlt_job):
+    """Chains per path length are within one of chains * b_d / b, and the gains
+    make each length's chains carry exactly b_d's share."""
+    cs, s, parts, _ = mmlt_job
+    M = SMALL["max_depth"]
+    sm = dataclasses.replace(s, chains=1000)
+    norm = kernel.finish_bootstrap(cs, sm, parts)
+    b_d = mlt_common.per_length_b(norm.b_sum, norm.b_n, norm.direct)
+    W_d = np.bincount(1 + np.arange(parts[0].weights.size) % M, weights=parts[0].weights,
+                      minlength=M + 1)  # fmt: skip
+    alloc = np.where(W_d > 0, b_d, 0.0)
+    n_d = np.bincount(norm.chain_depth, minlength=M + 1)
+    expect = sm.chains * alloc / alloc.sum()
+    assert np.all(np.abs(n_d - expect) <= 1.0), (n_d, expect)
+    for d in np.flatnonzero(n_d):
+        g = norm.chain_gain[norm.chain_depth == d]
+        assert g.sum() * norm.b / sm.chains == pytest.approx(alloc[d], rel=1e-12)
+    # weights of zero are never chosen; the start set is seeded and order-dealt
+    assert np.all(parts[0].weights[norm.chain_start] > 0)
+    again = kernel.finish_bootstrap(cs, sm, parts)
+    assert again.chain_start.tobytes() == norm.chain_start.tobytes()
+    pbrt = dataclasses.replace(sm, options={"chain_starts": "pbrt"})
+    assert np.all(kernel.finish_bootstrap(cs, pbrt, parts).chain_gain == 1.0)

@@ -1,7 +1,8 @@
 """``mltfarm bench``: run time against error, references and the convergence-rate check.
 
     mltfarm bench [--quick] [--out DIR] [--scenes ...] [--integrators ...] [--budgets ...]
-                  [--workers N] [--seeds ...] [--width W --height H] [--references DIR]
+                  [--workers N] [--seeds ...] [--width W --height H | --scale F]
+                  [--references DIR]
     mltfarm bench --build-references [--quick] [--scenes ...] [--ref-seconds S] ...
 
 For every scene x integrator x seed x budget it renders with a time budget
@@ -55,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--width", type=int)
     p.add_argument("--height", type=int)
+    p.add_argument("--scale", type=float,
+                   help="render every scene at this fraction of its own film size")  # fmt: skip
     p.add_argument("--references", type=Path, help="reference folder")
     p.add_argument("--calibration", type=Path, help="calibration.json with the slope margin")
     p.add_argument("--no-flip", action="store_true", help="skip HDR-FLIP")
@@ -90,6 +93,8 @@ def _resolve(args: argparse.Namespace) -> dict[str, Any]:
     for sc in scenes:
         if args.width or args.height:
             res[sc] = (args.width, args.height)
+        elif args.scale:
+            res[sc] = _scaled(sc, args.scale)
         else:
             res[sc] = QUICK_SCENES.get(sc, (None, None)) if args.quick else (None, None)
     return {
@@ -100,6 +105,13 @@ def _resolve(args: argparse.Namespace) -> dict[str, Any]:
         "refs": args.references or (QUICK_DIR if args.quick else DEFAULT_DIR),
         "ref_seconds": args.ref_seconds or (240.0 if args.quick else 3600.0),
     }  # fmt: skip
+
+
+def _scaled(scene: str, scale: float) -> tuple[int, int]:
+    from mltfarm.services.render import kernel
+
+    w, h, _ = kernel.RenderSettings().resolved(kernel.load_job_scene(scene))
+    return max(8, round(w * scale)), max(8, round(h * scale))
 
 
 def main(argv: list[str] | None = None) -> int:

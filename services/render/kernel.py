@@ -124,6 +124,8 @@ class Normalization(_Blob):
     direct: float = 0.0  # b's share from directly visible emitters
     b_sum: np.ndarray = field(default_factory=lambda: np.zeros(1))  # (M+1,) per path length
     b_n: np.ndarray = field(default_factory=lambda: np.zeros(1))  # (M+1,) sample counts
+    # (chains,) float64 splat gain per chain (mmlt: b_d n / (b n_d)); empty means all 1
+    chain_gain: np.ndarray = field(default_factory=lambda: np.ones(0))
 
 
 # -- scene loading and per-process context ------------------------------------------------

@@ -67,8 +67,8 @@ def start_paths_of(ctx: SceneContext, s: Any, index: np.ndarray, M: int) -> Path
     from . import mlt_common, mmlt
 
     n = index.size
-    X = mlt_common.bootstrap_samples(s, index, mmlt.dims(M), M)
     depth = 1 + index % M
+    X = mlt_common.start_samples(ctx, s, index, depth, mmlt.dims(M), M)
     Dc, Dl = camera_dims(M), light_dims(M)
     Uc, Ul, Un = X[:, :Dc], X[:, Dc : Dc + Dl], X[:, Dc + Dl :]
     sl, tl, _ = mmlt.choose_strategy(depth, Un[:, 0], not ctx.lights.has_area)

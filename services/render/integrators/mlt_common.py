@@ -31,6 +31,7 @@ from .subpath import camera_dims, light_dims
 BOOTSTRAP_BLOCK = 4096
 DOMAIN_RESAMPLE = 3
 DOMAIN_DIRECT = 4
+DOMAIN_STRATEGY = 5
 CHAINS_PER_UNIT = 1024
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 Contribution = Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray, int]]
@@ -121,7 +122,8 @@ def run_bootstrap(ctx: SceneContext, s: Any, start: int, stop: int) -> Any:
         X = bootstrap_samples(s, index, D, M)
         if s.integrator in _MULTIPLEXED:
             depth = _depth_of(s, index, M)
-            I, I_all = mmlt.bootstrap_contribution(ctx, X, depth, M)
+            I_pick, I_all = mmlt.bootstrap_contribution(ctx, X, depth, M)
+            I = I_pick if pbrt_starts(s) else I_all  # see mmlt.redraw_strategy
             I_all = np.where(depth == 1, 0.0, I_all)
         else:
             _, C, I, _ = contrib(ctx, X, None, M)
@@ -187,14 +189,93 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
     b_sum = np.array([est[bucket == d].sum() for d in range(M + 1)])
     b_n = np.bincount(bucket, minlength=M + 1).astype(np.float64)
     direct = float(sum(p.direct for p in parts))
-    table = AliasTable(w)
-    u = uniforms(stream_keys(s.seed, DOMAIN_RESAMPLE, np.arange(1)), 0, s.chains)[0]
-    start = table.sample(u).astype(np.int64)
+    b = normalization_b(direct, b_sum, b_n)
+    start, gain = chain_starts(s, w, per_length_b(b_sum, b_n, direct), b, M, scene)
     depth0 = _depth_of(s, start, M)
     chain_depth = depth0 if depth0 is not None else np.zeros(s.chains, np.int64)
-    return Normalization(b=normalization_b(direct, b_sum, b_n), chain_start=start,
-                         chain_depth=chain_depth.astype(np.int64), direct=direct,
-                         b_sum=b_sum, b_n=b_n)  # fmt: skip
+    return Normalization(b=b, chain_start=start, chain_depth=chain_depth.astype(np.int64),
+                         direct=direct, b_sum=b_sum, b_n=b_n, chain_gain=gain)  # fmt: skip
+
+
+def chain_starts(s: Any, w: np.ndarray, b_d: np.ndarray, b: float, M: int, scene: Any
+                 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(start, gain): (chains,) int64 bootstrap indices drawn in proportion to the
+    weights w (n,), and (chains,) float64 splat gains.
+
+    Default (stratified): chains are dealt to path lengths in proportion to b_d
+    (M+1,), the low-variance all-strategy estimate, and within a length by
+    systematic resampling over the samples in Morton order of their film position.
+    So every length and region gets its expected share of chains to within one,
+    where i.i.d. draws (pbrt-v4) scatter them with Poisson noise that slowly mixing
+    chains keep for the whole render. An mmlt chain never changes length, so its
+    splats get gain b_d n / (b n_d): the chains of length d then sum to exactly
+    b_d's share of the image (a length whose bootstrap found no path gets no
+    chains). The strata are dealt to chains in a seeded random order, so a unit
+    gets no particular region or length.
+
+    options["chain_starts"] = "pbrt" restores pbrt-v4's starts: i.i.d. alias-table
+    draws over each sample's own-strategy I, gain 1, no strategy redraw.
+    """
+    n = s.chains
+    u = uniforms(stream_keys(s.seed, DOMAIN_RESAMPLE, np.arange(1)), 0, n + 2)[0]
+    ones = np.ones(n)
+    if pbrt_starts(s):
+        return AliasTable(w).sample(u[:n]).astype(np.int64), ones
+    bucket = _bucket(s, np.arange(w.size), M)
+    order = _sample_order(s, w.size, M, scene)
+    W_d = np.bincount(bucket, weights=w, minlength=M + 1)
+    alloc = np.where(W_d > 0, b_d, 0.0) if s.integrator in _MULTIPLEXED else (W_d > 0) * 1.0
+    n_d = np.bincount(_systematic(np.cumsum(alloc), n, u[n]), minlength=M + 1)
+    strata, gain = [], []
+    for d in np.flatnonzero(n_d):
+        sel = order[bucket[order] == d]
+        strata.append(sel[_systematic(np.cumsum(w[sel]), int(n_d[d]), u[n + 1])])
+        gain.append(np.full(n_d[d], alloc[d] * n / (b * n_d[d])))
+    deal = np.random.Generator(np.random.Philox(key=int(stream_keys(
+        s.seed, DOMAIN_RESAMPLE, np.array([2]))[0]))).permutation(n)  # fmt: skip
+    g = np.concatenate(gain)[deal] if s.integrator == "mmlt" else ones
+    return np.concatenate(strata)[deal].astype(np.int64), g
+
+
+def pbrt_starts(s: Any) -> bool:
+    return (s.options or {}).get("chain_starts", "stratified") == "pbrt"
+
+
+def start_samples(ctx: SceneContext, s: Any, index: np.ndarray, depth: np.ndarray | None,
+                  D: int, M: int) -> np.ndarray:  # fmt: skip
+    """(n, D) start states of chains that resampled bootstrap samples ``index``: the
+    samples' primary sample vectors; for multiplexed chains with the strategy
+    redrawn (mmlt.redraw_strategy) from a stream of (seed, bootstrap index), so a
+    start is still a function of the job seed and the bootstrap index alone."""
+    X = bootstrap_samples(s, index, D, M)
+    if s.integrator not in _MULTIPLEXED or pbrt_starts(s) or depth is None:
+        return X
+    u = uniforms(stream_keys(s.seed, DOMAIN_STRATEGY, index), 0, 2)
+    return mmlt.redraw_strategy(ctx, X, depth, M, u)
+
+
+def _systematic(cdf: np.ndarray, k: int, u: float) -> np.ndarray:
+    """k indices into cdf's entries, at the points (j + u) / k of its total."""
+    pos = (np.arange(k) + u) * (cdf[-1] / k)
+    return np.minimum(np.searchsorted(cdf, pos, side="right"), cdf.size - 1)
+
+
+def _sample_order(s: Any, n: int, M: int, scene: Any) -> np.ndarray:
+    """Bootstrap indices sorted by (path length bucket, Morton code of the pixel)."""
+    w, h, _ = s.resolved(scene)
+    index = np.arange(n, dtype=np.int64)
+    strata = M if s.integrator in _MULTIPLEXED else 1
+    X = primary_samples(s.seed, index, 2, strata, (0, 1))
+    ix = np.minimum((X[:, 0] * w).astype(np.int64), w - 1)
+    iy = np.minimum((X[:, 1] * h).astype(np.int64), h - 1)
+    return np.lexsort((_morton(ix, iy), _bucket(s, index, M)))
+
+
+def _morton(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    code = np.zeros_like(x)
+    for bit in range(16):
+        code |= ((x >> bit) & 1) << (2 * bit) | ((y >> bit) & 1) << (2 * bit + 1)
+    return code
 
 
 def _check_tiling(parts: list[Any], n: int) -> None:
@@ -214,10 +295,15 @@ def chain_b(norm: Any, depth: np.ndarray, integrator: str) -> np.ndarray | float
     path length d, so its own b_d (the direct-emission grid's share for d = 1)."""
     if integrator != "mmlt":
         return float(norm.b)
-    b_n = np.asarray(norm.b_n, dtype=np.float64)
-    b_d = np.asarray(norm.b_sum, dtype=np.float64) / np.where(b_n > 0, b_n, 1.0)
-    b_d[1:2] = float(norm.direct)
-    return b_d[depth]
+    return per_length_b(norm.b_sum, norm.b_n, norm.direct)[depth]
+
+
+def per_length_b(b_sum: np.ndarray, b_n: np.ndarray, direct: float) -> np.ndarray:
+    """(M+1,) b_d: each path length's share of b (d = 1 from the direct grid)."""
+    b_n = np.asarray(b_n, dtype=np.float64)
+    b_d = np.asarray(b_sum, dtype=np.float64) / np.where(b_n > 0, b_n, 1.0)
+    b_d[1:2] = float(direct)
+    return b_d
 
 
 def _bucket(s: Any, index: np.ndarray, M: int) -> np.ndarray:
@@ -245,17 +331,21 @@ def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any) -> tuple[np.ndarra
     chains = np.arange(unit * CHAINS_PER_UNIT, min((unit + 1) * CHAINS_PER_UNIT, s.chains))
     film = Film(w, h)
     depth = np.asarray(norm.chain_depth)[chains]
+    gain = np.asarray(norm.chain_gain, dtype=np.float64)
     stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains], depth,
                        mutations_per_chain(s, w * h), film, contrib, dims(M), M,
-                       b=chain_b(norm, depth, s.integrator))  # fmt: skip
+                       b=chain_b(norm, depth, s.integrator),
+                       gain=gain[chains] if gain.size else 1.0)  # fmt: skip
     stats["nonfinite"] += film.nonfinite
     return film.data, stats
 
 
 def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
                depth: np.ndarray, n_mutations: int, film: Film, contrib: Contribution,
-               D: int, M: int, b: float | np.ndarray = 1.0) -> dict[str, float]:  # fmt: skip
-    """Advance chains (n,) in lockstep for n_mutations each, splatting into film.
+               D: int, M: int, b: float | np.ndarray = 1.0, gain: float | np.ndarray = 1.0
+               ) -> dict[str, float]:  # fmt: skip
+    """Advance chains (n,) in lockstep for n_mutations each, splatting into film
+    (each chain's splats scaled by its gain, see :func:`chain_starts`).
 
     options["kelemen_weights"] switches to Kelemen et al.'s large-step weighting:
     splats (a + large) / (I(y) + p_large b) and (1 - a) / (I(x) + p_large b),
@@ -266,7 +356,7 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     depth_arg = depth if s.integrator == "mmlt" else None
     keys = stream_keys(s.seed, DOMAIN_CHAIN, chains)
     # ---- chain state (one row per chain) -----------------------------------------
-    X = bootstrap_samples(s, start, D, M)  # (n, D) current primary samples
+    X = start_samples(ctx, s, start, depth_arg, D, M)  # (n, D) current primary samples
     pix_x, C_x, I_x, verts = contrib(ctx, X, depth_arg, M)  # its splats and target
     I_x = np.where(np.isfinite(I_x), I_x, 0.0)
     # -------------------------------------------------------------------------------
@@ -287,8 +377,8 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
         else:
             w_y = np.where(I_y > 0, a / np.where(I_y > 0, I_y, 1.0), 0.0)
             w_x = np.where(I_x > 0, (1 - a) / np.where(I_x > 0, I_x, 1.0), 0.0)
-        splat(film, pix_y, C_y, w_y)
-        splat(film, pix_x, C_x, w_x)
+        splat(film, pix_y, C_y, w_y * gain)
+        splat(film, pix_x, C_x, w_x * gain)
         acc = u_acc < a
         X = np.where(acc[:, None], Y, X)
         pix_x = np.where(acc[:, None], pix_y, pix_x)
