@@ -25,6 +25,9 @@ MLT_INTEGRATORS = ("pssmlt", "mmlt", "mlt")
 INTEGRATORS = ("pt", "bdpt", *MLT_INTEGRATORS)
 
 
+MutationName = Literal["bidir", "lens", "caustic", "multichain", "lens_subpath"]
+
+
 class JobState(StrEnum):
     QUEUED = "queued"
     BOOTSTRAPPING = "bootstrapping"
@@ -70,11 +73,18 @@ class MltOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    mutations: dict[Literal["bidir", "lens", "caustic", "multichain", "lens_subpath"], float] | None = (
-        Field(None, description="mlt: relative probability of each mutation; 0 switches it off")
+    mutations: dict[MutationName, float] | None = Field(
+        None, description="mlt: relative probability of each mutation; 0 switches it off"
     )
     kelemen_weights: bool = Field(False, description="pssmlt/mmlt: Kelemen's large-step weights")
     sigma: float | None = Field(None, gt=0, lt=1, description="Gaussian small steps (pbrt-v4)")
+    separate_direct: bool = Field(
+        False, description="mmlt/mlt: paths of 1-2 edges from a path tracer, not the chains"
+    )
+    direct_spp: int | None = Field(None, ge=1, le=4096, description="separate_direct spp (16)")
+    chain_starts: Literal["stratified", "pbrt"] = Field(
+        "stratified", description="MLT chain starts: stratified, or pbrt-v4's i.i.d. draws"
+    )
 
     def to_kernel(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
@@ -88,6 +98,12 @@ class MltOptions(BaseModel):
             out["kelemen_weights"] = True
         if self.sigma is not None:
             out["sigma"] = self.sigma
+        if self.separate_direct:
+            out["separate_direct"] = True
+        if self.direct_spp is not None:
+            out["direct_spp"] = self.direct_spp
+        if self.chain_starts != "stratified":
+            out["chain_starts"] = self.chain_starts
         return out
 
 

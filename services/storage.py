@@ -25,6 +25,17 @@ import tempfile
 from pathlib import Path
 
 
+def _file_mode() -> int:
+    # mkstemp makes 0600 files; results should get the mode open() would give them.
+    # Read once at import, while no other thread can race on the process umask.
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+FILE_MODE = _file_mode()
+
+
 class Storage:
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root).resolve()
@@ -41,6 +52,7 @@ class Storage:
         p = self.path(rel)
         p.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=".tmp-" + p.name)
+        os.chmod(tmp, FILE_MODE)
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
@@ -69,6 +81,7 @@ class Storage:
         p.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=".tmp-", suffix=p.suffix)
         os.close(fd)
+        os.chmod(tmp, FILE_MODE)
         return Path(tmp)
 
     def commit(self, tmp: Path, rel: str) -> str:

@@ -41,7 +41,7 @@ SMALL = dict(width=32, height=32, max_depth=4)
 K = 8
 K_REF = 16  # PT reference runs: the reference's own error must stay well below 1 %
 SEEDS = {"pt": range(1, 51), "bdpt": range(101, 151),
-         "mmlt": range(201, 251), "pssmlt": range(301, 351)}  # fmt: skip
+         "mmlt": range(201, 251), "pssmlt": range(301, 351), "mlt": range(401, 451)}  # fmt: skip
 PT = dict(spp=64)
 BDPT = dict(spp=16)
 MLT = dict(mpp=16, chains=1024, bootstrap=20_000)
@@ -154,8 +154,9 @@ def check_mlt(key, integrator, size, ref_integrator="pt", ref_kw=PT, mlt_kw=MLT,
     w, h = size["width"], size["height"]
     print("\n" + ag.summary(f"{integrator} vs {ref_integrator} on {key} {size} {mlt_kw}"))
     m = c["mutations"]
+    large = c.get("large_steps", 0) / m
     print(f"   b={r.norm.b:.6g} acceptance={c['accepted'] / m:.3f} "
-          f"large steps={c['large_steps'] / m:.3f} nonfinite={c['nonfinite']:.0f}")  # fmt: skip
+          f"large steps={large:.3f} nonfinite={c['nonfinite']:.0f}")  # fmt: skip
     assert np.all(np.isfinite(test))
     n_chains = mlt_kw["chains"]
     per_chain = int(np.ceil(mlt_kw["mpp"] * w * h / n_chains))
@@ -168,7 +169,7 @@ def check_mlt(key, integrator, size, ref_integrator="pt", ref_kw=PT, mlt_kw=MLT,
     mh.assert_k_sigma(ag.blocks)
 
 
-@pytest.mark.parametrize("integrator", ["mmlt", "pssmlt"])
+@pytest.mark.parametrize("integrator", ["mmlt", "pssmlt", "mlt"])
 def test_mlt_converges_to_pt(integrator):
     # pssmlt costs ~4x more per mutation (every strategy): half the mutations.
     check_mlt("cornell", integrator, SMALL, mlt_kw=MLT if integrator == "mmlt" else PSSMLT)
@@ -182,12 +183,60 @@ def test_mmlt_kelemen_weights_converge_to_pt():
     check_mlt("cornell", "mmlt", SMALL, k=4, mlt_kw=dict(MLT, options={"kelemen_weights": True}))
 
 
+@pytest.mark.parametrize("integrator", ["mmlt", "mlt"])
+def test_separate_direct_converges_to_pt(integrator):
+    """Paths of 1-2 edges from the direct-lighting units, the rest from the chains."""
+    opts = {"separate_direct": True, "direct_spp": 128}  # its own noise must stay < 1 %
+    check_mlt("cornell", integrator, SMALL, mlt_kw=dict(MLT, options=opts))
+    r = mh.render("cornell", integrator, seed=7, **SMALL, **dict(MLT, options=opts))
+    w, h = SMALL["width"], SMALL["height"]
+    assert r.counts["direct_samples"] == 128 * w * h
+    full = mh.render("cornell", integrator, seed=7, **SMALL, **MLT)
+    # b is then the chains' share only: paths of 3+ edges
+    assert 0 < r.norm.b < 0.8 * full.norm.b
+
+
+def test_separate_direct_keeps_each_part_whole_when_units_are_dropped():
+    """A time budget may drop units of either kind: the chains' part is normalized by
+    the mutations done and the direct part by the samples done, independently."""
+    cs = mh.scene("cornell")
+    s = mh.settings("mmlt", seed=3, mpp=8, chains=2048, bootstrap=20_000,
+                    options={"separate_direct": True, "direct_spp": 4}, **SMALL)  # fmt: skip
+    pl = kernel.plan(cs, s)
+    n_chain = 2
+    assert pl.n_units == n_chain + 1  # 4 * 32 * 32 direct samples fit one unit
+    norm = kernel.finish_bootstrap(cs, s, [kernel.run_bootstrap(cs, s, a, b)
+                                           for a, b in pl.bootstrap_ranges])  # fmt: skip
+    res = [kernel.run_unit(cs, s, u, norm) for u in range(pl.n_units)]
+    assert all(r.film.shape == (2, 32, 32, 3) for r in res)
+    lum = np.array([0.2126, 0.7152, 0.0722])
+
+    def image(units):
+        tot = kernel.merge_films([res[u] for u in units])
+        return kernel.assemble(cs, s, tot, norm, len(units))[0].astype(np.float64)
+
+    direct = image([2])
+    for units in ([0, 1, 2], [0, 2], [1, 2]):
+        chains = image(units) - direct
+        # every mutation splats luminance weight exactly 1: the chains' part has mean b
+        assert (chains @ lum).mean() == pytest.approx(norm.b, rel=1e-5)
+    only_chains = image([0, 1])
+    np.testing.assert_allclose(only_chains, image([0, 1, 2]) - direct, rtol=1e-5, atol=1e-6)
+
+
+def test_mmlt_pbrt_chain_starts_converge_to_pt():
+    check_mlt("cornell", "mmlt", SMALL, k=4, mlt_kw=dict(MLT, options={"chain_starts": "pbrt"}))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("key, integrator, size, ref, k", [
     ("cornell", "mmlt", dict(width=64, height=64, max_depth=6), "pt", 8),
     ("cornell", "pssmlt", dict(width=64, height=64, max_depth=6), "pt", 8),
     pytest.param("egg", "mmlt", dict(width=32, height=32, max_depth=5), "bdpt", 12, marks=CI),
     ("egg", "pssmlt", dict(width=32, height=32, max_depth=5), "bdpt", 8),
+    ("egg", "mlt", dict(width=32, height=32, max_depth=5), "bdpt", 8),
+    ("pool", "mmlt", dict(width=32, height=32, max_depth=5), "bdpt", 8),
+    ("pool", "mlt", dict(width=32, height=32, max_depth=5), "bdpt", 8),
 ])  # fmt: skip
 def test_mlt_converges_slow(key, integrator, size, ref, k):
     ref_kw = dict(spp=128) if ref == "pt" else dict(spp=32)
@@ -209,6 +258,14 @@ def test_mmlt_converges_on_door():
     # door's image mean is only known to ~2 % at this budget (12 runs each side: PT
     # 1.4 %, mmlt 1.7 %): the mean is tested at 4 sigma, not against 1 %.
     check_mlt("door", "mmlt", size, ref_kw=dict(spp=128), mlt_kw=mlt_kw, k=12, mean_tol=None)
+
+
+@pytest.mark.slow
+def test_mlt_converges_on_door():
+    """Veach's MLT on door, same statistics as mmlt's door test."""
+    size = dict(width=48, height=32, max_depth=6)
+    mlt_kw = dict(mpp=64, chains=256, bootstrap=40_000)
+    check_mlt("door", "mlt", size, ref_kw=dict(spp=128), mlt_kw=mlt_kw, k=12, mean_tol=None)
 
 
 @pytest.mark.slow

@@ -39,11 +39,19 @@ from reference_tools import (
 ALPHA = 0.01
 
 
-def check_against_mitsuba(name: str, integrator: str, spp: int, n_seeds: int, seed0: int) -> None:
+def check_against_mitsuba(name: str, integrator: str, spp: int, n_seeds: int, seed0: int,
+                          mlt_kw: dict | None = None) -> None:  # fmt: skip
     ref = load_reference(name)
     scene = kernel.load_job_scene(REFERENCE_DIR / f"{name}.xml")
     assert (scene.height, scene.width) == ref.image.shape[:2]
-    reps = replicas(scene, integrator, spp, range(seed0, seed0 + n_seeds))  # (K, H, W, 3)
+    seeds = range(seed0, seed0 + n_seeds)
+    if mlt_kw is None:
+        reps = replicas(scene, integrator, spp, seeds)  # (K, H, W, 3)
+    else:  # the MLT family through the whole bootstrap -> chains -> assemble pipeline
+        import mlt_helpers as mh
+
+        reps = mh.runs(str(REFERENCE_DIR / f"{name}.xml"), integrator, seeds, **mlt_kw)
+        spp = int(mlt_kw["mpp"])
     b = ref.block
 
     # image mean
@@ -96,6 +104,24 @@ def test_matches_mitsuba(name, integrator, spp, seeds):
 )
 def test_matches_mitsuba_full(name, integrator, spp, seeds):
     check_against_mitsuba(name, integrator, spp, seeds, seed0=1000)
+
+
+# The MLT family on the scenes without an environment light (issue 3 and 5). Chains of
+# 128-256 mutations; the printed "spp" is the mutations per pixel.
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "name,integrator,mpp,seeds",
+    [
+        ("box_diffuse", "mmlt", 32, 12),
+        ("specular", "mmlt", 32, 12),
+        ("box_diffuse", "pssmlt", 16, 8),
+        ("box_diffuse", "mlt", 16, 12),
+        ("specular", "mlt", 16, 12),
+    ],
+)
+def test_mlt_family_matches_mitsuba(name, integrator, mpp, seeds):
+    kw = dict(mpp=mpp, chains=1024 if integrator == "mmlt" else 512, bootstrap=100_000)
+    check_against_mitsuba(name, integrator, 0, seeds, seed0=2000, mlt_kw=kw)
 
 
 # -- pointwise semantics against Mitsuba's own plugins (scalar_rgb; skipped without it) --

@@ -95,7 +95,9 @@ class _Blob:
             for f in fields(cls):  # type: ignore[arg-type]
                 if f.name == "counts":
                     keys = [str(k) for k in z["__counts_keys"]]
-                    kw["counts"] = {k: float(v) for k, v in zip(keys, z["__counts_vals"])}
+                    kw["counts"] = {
+                        k: float(v) for k, v in zip(keys, z["__counts_vals"], strict=True)
+                    }
                 else:
                     v = z[f.name]
                     kw[f.name] = v.item() if v.ndim == 0 else v
@@ -278,7 +280,12 @@ def assemble(
     else:
         assert norm is not None
         mutations = max(c.get("mutations", 0.0), 1.0)
-        img = total.film * (norm.b * (w * h) / mutations)
+        film = total.film
+        if film.ndim == 4:  # separate_direct: (chains, direct-lighting samples)
+            direct = max(c.get("direct_samples", 0.0), 1.0)
+            img = film[0] * (norm.b * (w * h) / mutations) + film[1] * ((w * h) / direct)
+        else:
+            img = film * (norm.b * (w * h) / mutations)
     meta: dict[str, object] = {
         "integrator": s.integrator,
         "seed": s.seed,

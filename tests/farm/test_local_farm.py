@@ -26,6 +26,11 @@ def test_same_bits_with_one_or_two_workers(tmp_path):
         "tiny", p.model_copy(update={"seed": 4}), tmp_path / "c.exr", workers=2, settings=_fs()
     )
     assert c.exr.read_bytes() != a.exr.read_bytes()
+    # results get the mode open() would give them (mkstemp alone makes them 0600)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    for f in (a.exr, a.png):
+        assert f.stat().st_mode & 0o777 == 0o666 & ~mask, oct(f.stat().st_mode)
 
 
 def test_mlt_job_bootstraps_normalizes_and_renders(tmp_path):

@@ -78,7 +78,7 @@ def _gather(path: Subpaths, lanes: np.ndarray, i: np.ndarray) -> dict[str, np.nd
     if lanes.size == n and n and np.all(i == i[0]):  # one strategy for all lanes: slices
         return {k: getattr(path, k)[:, int(i[0])].copy() for k in _FIELDS}
     flat = lanes * K + i
-    return {k: getattr(path, k).reshape(n * K, -1)[flat].reshape((flat.size, *getattr(path, k).shape[2:]))
+    return {k: (a := getattr(path, k)).reshape(n * K, -1)[flat].reshape((flat.size, *a.shape[2:]))
             for k in _FIELDS}  # fmt: skip
 
 

@@ -155,6 +155,9 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
         counts[f"{k}_proposed"] = 0.0
         counts[f"{k}_accepted"] = 0.0
     n = chains.size
+    from .mlt_common import min_edges
+
+    min_vertices = min_edges(s)  # a path of L vertices has L - 1 edges
     for step in range(n_mutations):
         u = uniforms(keys, step, D)
         kind = np.minimum(np.searchsorted(cdf, u[:, 0] * cdf[-1], side="right"), len(cdf) - 1)
@@ -185,6 +188,7 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             _merge_measure(my, idx, prop.my)
             ratio[idx], ok[idx] = prop.ratio, prop.ok
             counts[f"{name}_proposed"] += float(idx.size)
+        ok &= min_vertices < Y.L  # separate_direct: the chains carry no short paths
         I_x = mx.lum
         I_y = np.where(ok, my.lum, 0.0)
         bad = ~np.isfinite(I_y) | ~np.isfinite(ratio)

@@ -32,6 +32,9 @@ BOOTSTRAP_BLOCK = 4096
 DOMAIN_RESAMPLE = 3
 DOMAIN_DIRECT = 4
 DOMAIN_STRATEGY = 5
+DIRECT_RNG_KIND = 7  # kernel.unit_rng kind of the separate direct-lighting units
+DIRECT_SPP = 16  # Mitsuba 0.6 MLT's directSamples
+DIRECT_UNIT_SAMPLES = 1 << 18
 CHAINS_PER_UNIT = 1024
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 Contribution = Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray, int]]
@@ -63,8 +66,31 @@ def plan(scene: Any, s: Any) -> Any:
     ranges = [(a, min(a + per, n_boot)) for a in range(0, n_boot, per)]
     n_units = math.ceil(s.chains / CHAINS_PER_UNIT)
     per_chain = mutations_per_chain(s, w * h)
-    cost = [min(CHAINS_PER_UNIT, s.chains - u * CHAINS_PER_UNIT) * per_chain for u in range(n_units)]
-    return Plan(ranges, n_units, [float(c) for c in cost])
+    per_unit = [min(CHAINS_PER_UNIT, s.chains - u * CHAINS_PER_UNIT) for u in range(n_units)]
+    cost = [float(c * per_chain) for c in per_unit]
+    if separate_direct(s):  # direct-lighting units follow the chain units
+        total = direct_spp(s) * w * h
+        cost += [float(min(DIRECT_UNIT_SAMPLES, total - a))
+                 for a in range(0, total, DIRECT_UNIT_SAMPLES)]  # fmt: skip
+    return Plan(ranges, len(cost), cost)
+
+
+def separate_direct(s: Any) -> bool:
+    """options["separate_direct"] (mmlt, mlt): paths of one and two edges (emitters
+    seen directly, direct lighting) come from a path tracer with next-event
+    estimation (direct_spp samples per pixel, default 16) instead of the chains,
+    which then only carry paths of three or more edges (Veach 11.3.3, Mitsuba's
+    separateDirect)."""
+    return s.integrator in _MULTIPLEXED and bool((s.options or {}).get("separate_direct"))
+
+
+def direct_spp(s: Any) -> int:
+    return max(1, int((s.options or {}).get("direct_spp", DIRECT_SPP)))
+
+
+def min_edges(s: Any) -> int:
+    """The shortest path (in edges) the chains carry."""
+    return 3 if separate_direct(s) else 1
 
 
 def mutations_per_chain(s: Any, n_pixels: int) -> int:
@@ -171,14 +197,22 @@ def _finite_positive(x: np.ndarray) -> np.ndarray:
 
 
 def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
-    from ..kernel import Normalization, NoLightError
+    from ..kernel import NoLightError, Normalization
 
     parts = sorted(parts, key=lambda p: p.start)
     _check_tiling(parts, int(s.bootstrap))
     w = np.concatenate([np.asarray(p.weights, dtype=np.float64) for p in parts])
     est = np.concatenate([np.asarray(p.estimates, dtype=np.float64) for p in parts])
     _, _, M = s.resolved(scene)
+    if min_edges(s) > 1:  # separate_direct: the chains start on long paths only
+        w = np.where(_bucket(s, np.arange(w.size), M) < min_edges(s), 0.0, w)
     if not np.any(w > 0):
+        if separate_direct(s):
+            raise NoLightError(
+                f"the bootstrap found no light-carrying path of 3 or more edges in {w.size} "
+                "samples, so there is nothing for the chains with separate_direct: render "
+                "without it"
+            )
         raise NoLightError(
             f"the bootstrap found no light-carrying path in {w.size} samples: the scene "
             "has no light that reaches the camera (check lights, emitter orientation, "
@@ -189,8 +223,12 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
     b_sum = np.array([est[bucket == d].sum() for d in range(M + 1)])
     b_n = np.bincount(bucket, minlength=M + 1).astype(np.float64)
     direct = float(sum(p.direct for p in parts))
+    b_d = per_length_b(b_sum, b_n, direct)
     b = normalization_b(direct, b_sum, b_n)
-    start, gain = chain_starts(s, w, per_length_b(b_sum, b_n, direct), b, M, scene)
+    if min_edges(s) > 1:  # b is then the chains' share only
+        b_d[: min_edges(s)] = 0.0
+        b = float(b_d.sum())
+    start, gain = chain_starts(s, w, b_d, b, M, scene)
     depth0 = _depth_of(s, start, M)
     chain_depth = depth0 if depth0 is not None else np.zeros(s.chains, np.int64)
     return Normalization(b=b, chain_start=start, chain_depth=chain_depth.astype(np.int64),
@@ -320,12 +358,17 @@ def normalization_b(direct: float, b_sum: np.ndarray, b_n: np.ndarray) -> float:
     return float(direct + np.sum(b_sum[used] / b_n[used]))
 
 
-def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any) -> tuple[np.ndarray, dict[str, float]]:
-    """Run chains [unit * CHAINS_PER_UNIT, ...) for all their mutations."""
+def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
+             ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
+    """Run chains [unit * CHAINS_PER_UNIT, ...) for all their mutations; units past
+    the chains' are separate direct-lighting units."""
+    n_chain_units = math.ceil(s.chains / CHAINS_PER_UNIT)
+    if unit >= n_chain_units:
+        return _two_part(run_direct_unit(ctx, s, unit - n_chain_units), 1)
     if s.integrator == "mlt":
         from . import mlt
 
-        return mlt.run_unit(ctx, s, unit, norm)
+        return _two_part(mlt.run_unit(ctx, s, unit, norm), 0 if separate_direct(s) else None)
     contrib, dims = _integrator(s.integrator)
     w, h, M = s.resolved(ctx.scene)
     chains = np.arange(unit * CHAINS_PER_UNIT, min((unit + 1) * CHAINS_PER_UNIT, s.chains))
@@ -337,7 +380,37 @@ def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any) -> tuple[np.ndarra
                        b=chain_b(norm, depth, s.integrator),
                        gain=gain[chains] if gain.size else 1.0)  # fmt: skip
     stats["nonfinite"] += film.nonfinite
-    return film.data, stats
+    return _two_part((film.data, stats), 0 if separate_direct(s) else None)
+
+
+def _two_part(result: tuple[np.ndarray, dict[str, float]], part: int | None
+              ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
+    """With separate_direct every unit's film is (2, H, W, 3): the chains' splats in
+    [0] and the direct-lighting samples in [1], so that the sum over units keeps the
+    two apart and kernel.assemble scales each by the work actually done (a time
+    budget may drop units of either kind)."""
+    film, counts = result
+    if part is None:
+        return film, counts
+    out = np.zeros((2, *film.shape))
+    out[part] = film
+    return out, counts
+
+
+def run_direct_unit(ctx: SceneContext, s: Any, k: int) -> tuple[np.ndarray, dict[str, float]]:
+    """Samples [k * DIRECT_UNIT_SAMPLES, ...) of the direct-lighting path tracer
+    (max depth 2: emitters seen directly and direct lighting, with NEE and MIS)."""
+    from ..kernel import unit_rng
+    from . import path as pt
+
+    w, h, _ = s.resolved(ctx.scene)
+    total = direct_spp(s) * w * h
+    begin, end = k * DIRECT_UNIT_SAMPLES, min((k + 1) * DIRECT_UNIT_SAMPLES, total)
+    film = Film(w, h)
+    st = pt.render_samples(ctx, film, begin, end, unit_rng(s.seed, DIRECT_RNG_KIND, k), 2)
+    counts = {"direct_samples": float(st.samples), "vertices": float(st.vertices),
+              "nonfinite": float(film.nonfinite)}  # fmt: skip
+    return film.data, counts
 
 
 def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
@@ -361,7 +434,8 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     I_x = np.where(np.isfinite(I_x), I_x, 0.0)
     # -------------------------------------------------------------------------------
     counts = {"mutations": 0.0, "accepted": 0.0, "large_steps": 0.0, "large_accepted": 0.0,
-              "nonfinite": 0.0, "vertices": float(verts), "zero_start": float(np.sum(I_x <= 0))}  # fmt: skip
+              "nonfinite": 0.0, "vertices": float(verts),
+              "zero_start": float(np.sum(I_x <= 0))}  # fmt: skip
     for step in range(n_mutations):
         Y, large, u_acc = propose(X, keys, step, s.p_large, sigma=opts.get("sigma"))
         pix_y, C_y, I_y, verts = contrib(ctx, Y, depth_arg, M)
@@ -419,11 +493,13 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
         else:
             run_chains(ctx, s, np.arange(n), start, chain_depth, k, film, contrib, dims(M), M)
 
+    # Two runs of different lengths: their difference cancels the one-off cost of the
+    # start states (evaluating them, the strategy redraw), which would bias the rate low.
     t1 = time.perf_counter()
-    chains_for(1)
-    t_one = time.perf_counter() - t1
-    k = int(np.clip(seconds * 0.5 / max(t_one / 2, 1e-9), 2, 50))
+    chains_for(2)
+    t_two = time.perf_counter() - t1
+    k = int(np.clip(2 + seconds * 0.5 / max(t_two / 2, 1e-9), 4, 60))
     t2 = time.perf_counter()
     chains_for(k)
-    rate = (k - 1) * n / max(time.perf_counter() - t2 - t_one / 2, 1e-9)
+    rate = (k - 2) * n / max(time.perf_counter() - t2 - t_two, 1e-9)
     return rate, boot_rate

@@ -39,7 +39,7 @@ def trace_paths(
     pixel: (n,) int64 pixel indices. Returns L (n, 3) float64 (may contain
     non-finite values, which the film rejects) and the number of path vertices.
     """
-    scene, accel, lights, mt = ctx.scene, ctx.accel, ctx.lights, ctx.scene.materials
+    accel, lights, mt = ctx.accel, ctx.lights, ctx.scene.materials
     n = pixel.shape[0]
     o, d = ctx.camera.generate_rays(pixel, rng.random((n, 2)))
 
@@ -127,7 +127,8 @@ def _next_event(
     """
     mt = ctx.scene.materials
     ls = ctx.lights.sample_li(p, u[:, 0], u[:, 1:3])
-    wi = np.column_stack([np.einsum("ij,ij->i", ls.wi, f[sel]) for f in (frame.s, frame.t, frame.n)])
+    axes = (frame.s, frame.t, frame.n)
+    wi = np.column_stack([np.einsum("ij,ij->i", ls.wi, f[sel]) for f in axes])
     f = bsdfs.eval(mt, mid, wo, wi, RADIANCE)
     ok = (ls.pdf > 0) & (f.max(axis=1) > 0) & (ls.Li.max(axis=1) > 0) & (wi[:, 2] != 0)
     out = np.zeros_like(p)

@@ -236,7 +236,7 @@ def _light_table(
         elif isinstance(light, ConstantLight):
             L = np.array(light.radiance, dtype=np.float64)
             rows.append(dict(kind=LIGHT_CONSTANT, radiance=L,
-                             power=math.pi * 4 * math.pi * radius**2 * float(LUMINANCE @ L)))  # fmt: skip
+                             power=4 * math.pi**2 * radius**2 * float(LUMINANCE @ L)))  # fmt: skip
     n = len(rows)
 
     def col(name: str, shape: tuple[int, ...], dtype: type, default: object = 0) -> np.ndarray:

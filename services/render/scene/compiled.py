@@ -135,8 +135,12 @@ class CompiledScene:
         """A picklable dict from which :func:`from_arrays` rebuilds the scene."""
         import dataclasses
 
-        return {f.name: getattr(self, f.name) if f.name not in ("materials", "lights")
-                else dataclasses.asdict(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        return {
+            f.name: getattr(self, f.name)
+            if f.name not in ("materials", "lights")
+            else dataclasses.asdict(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+        }
 
     @staticmethod
     def from_arrays(d: dict[str, object]) -> CompiledScene:

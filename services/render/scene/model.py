@@ -80,9 +80,7 @@ class Film(_Strict):
     @model_validator(mode="after")
     def _check_pixels(self) -> Film:
         if self.width * self.height > MAX_PIXELS:
-            raise ValueError(
-                f"film {self.width}x{self.height} has more than {MAX_PIXELS} pixels"
-            )
+            raise ValueError(f"film {self.width}x{self.height} has more than {MAX_PIXELS} pixels")
         return self
 
 
@@ -128,9 +126,7 @@ class Dielectric(_Strict):
     specular_transmittance: RGB = (1.0, 1.0, 1.0)
 
 
-Material = Annotated[
-    Diffuse | Conductor | RoughConductor | Dielectric, Field(discriminator="type")
-]
+Material = Annotated[Diffuse | Conductor | RoughConductor | Dielectric, Field(discriminator="type")]
 
 ShapeType = Literal["mesh", "rectangle", "cube", "disk", "sphere", "file"]
 
