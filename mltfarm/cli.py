@@ -62,11 +62,17 @@ def _render_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--kelemen-weights", action="store_true",
                    help="pssmlt/mmlt: Kelemen's large-step weighting")  # fmt: skip
     g.add_argument("--sigma", type=float, help="Gaussian small steps of this size (pbrt-v4)")
-    g.add_argument("--separate-direct", action="store_true",
-                   help="mmlt/mlt: paths of 1-2 edges from a path tracer, not the chains")
+    g.add_argument(
+        "--separate-direct",
+        action="store_true",
+        help="mmlt/mlt: paths of 1-2 edges from a path tracer, not the chains",
+    )
     g.add_argument("--direct-spp", type=int, help="samples per pixel for --separate-direct")
-    g.add_argument("--chain-starts", choices=["stratified", "pbrt"],
-                   help="MLT chain starts: stratified (default) or pbrt-v4's i.i.d. draws")
+    g.add_argument(
+        "--chain-starts",
+        choices=["stratified", "pbrt"],
+        help="MLT chain starts: stratified (default) or pbrt-v4's i.i.d. draws",
+    )
 
 
 def _farm_flags(p: argparse.ArgumentParser, redis_required: bool = False) -> None:
