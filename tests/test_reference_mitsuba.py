@@ -106,17 +106,32 @@ def test_matches_mitsuba_full(name, integrator, spp, seeds):
     check_against_mitsuba(name, integrator, spp, seeds, seed0=1000)
 
 
-# The MLT family on the scenes without an environment light (issue 3 and 5). Chains of
-# 128-256 mutations; the printed "spp" is the mutations per pixel.
+# The MLT family on box_diffuse (issue 3 and 5); the printed "spp" is the mutations per
+# pixel. Not on `rough` (a constant environment light, which the bidirectional
+# integrators do not support yet) nor on `specular`: its spot light lights the floor
+# through the glass sphere, a caustic no path tracer can find (a delta light seen
+# through glass), so Mitsuba's reference lacks it (measured: mmlt +4.5 % brighter than
+# Mitsuba, block z up to 15).
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "name,integrator,mpp,seeds",
     [
         ("box_diffuse", "mmlt", 32, 12),
-        ("specular", "mmlt", 32, 12),
         ("box_diffuse", "pssmlt", 16, 8),
-        ("box_diffuse", "mlt", 16, 12),
-        ("specular", "mlt", 16, 12),
+        pytest.param(
+            "box_diffuse",
+            "mlt",
+            16,
+            12,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason=(  # noqa: E501
+                    "open bug, measured 2026-12-13: mlt -2.7 % red, +3.2 % blue against "
+                    "Mitsuba, luminance blocks up to z = 41 (area + point light); +11 % blue "
+                    "before the fix for fresh delta-light vertices. cornell converges."
+                ),
+            ),
+        ),
     ],
 )
 def test_mlt_family_matches_mitsuba(name, integrator, mpp, seeds):

@@ -351,6 +351,10 @@ def bidirectional(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: in
     # -- transition densities -------------------------------------------------------------
     fwd = p_delete(L, D, amin) * p_add(N, D, A, B, M) * strategy_sum(ctx, Y, my, A, N)
     amin_y = np.where(is_delta_light(ctx, Y.light[:, 0]), 1, 0)
+    # A fresh light vertex on a point/spot light could never be deleted again, so
+    # the reverse move does not exist (T(y->x) = 0): without this, chains drained
+    # from area lights into delta lights (box_diffuse: blue +11 %, red -3 %).
+    ok &= A - amin_y >= 0
     rev = p_delete(Lp, N, amin_y) * p_add(D, N, A, B, M) * strategy_sum(ctx, X, mx, A, D)
     ok &= (fwd > 0) & np.isfinite(fwd) & np.isfinite(rev)
     ratio = np.where(ok, rev / np.where(ok, fwd, 1.0), 0.0)
