@@ -263,12 +263,15 @@ def chain_starts(s: Any, w: np.ndarray, b_d: np.ndarray, b: float, M: int, scene
     order = _sample_order(s, w.size, M, scene)
     W_d = np.bincount(bucket, weights=w, minlength=M + 1)
     alloc = np.where(W_d > 0, b_d, 0.0) if s.integrator in _MULTIPLEXED else (W_d > 0) * 1.0
+    share = b  # an mmlt chain of length d carries b_d of b
+    if not alloc.sum() > 0:  # b's estimates missed every length the weights found
+        alloc, share = W_d, float(W_d.sum())
     n_d = np.bincount(_systematic(np.cumsum(alloc), n, u[n]), minlength=M + 1)
     strata, gain = [], []
     for d in np.flatnonzero(n_d):
         sel = order[bucket[order] == d]
         strata.append(sel[_systematic(np.cumsum(w[sel]), int(n_d[d]), u[n + 1])])
-        gain.append(np.full(n_d[d], alloc[d] * n / (b * n_d[d])))
+        gain.append(np.full(n_d[d], alloc[d] * n / (share * n_d[d])))
     deal = np.random.Generator(np.random.Philox(key=int(stream_keys(
         s.seed, DOMAIN_RESAMPLE, np.array([2]))[0]))).permutation(n)  # fmt: skip
     g = np.concatenate(gain)[deal] if s.integrator == "mmlt" else ones
