@@ -75,21 +75,37 @@ def lens(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, r1: float, r2:
     retrace the lens subpath E S* D with the same modes; z joins x_{m-1}."""
     n, K = X.mid.shape
     rows = np.arange(n)
-    cam = ctx.camera
     m_ = lens_vertex(mx, X)
     ok = (X.L >= 3) & (m_ >= 1) & (mx.lum > 0)
     ok &= nonspec(ctx, X, rows, np.maximum(m_ - 1, 0))
-    R = r2 * np.exp(-np.log(r2 / r1) * U[:, 0])
-    th = 2.0 * np.pi * U[:, 1]
+    Y, ok = _move_image_point(ctx, X, mx, m_, U[:, :2], r1, r2, ok)
+    return _join(ctx, X, Y, mx, m_, ok, ok.copy(), m_ - 1, m_)
+
+
+def _move_image_point(ctx: SceneContext, X: Paths, mx: Measure, m_: np.ndarray,
+                      u: np.ndarray, r1: float, r2: float, ok: np.ndarray
+                      ) -> tuple[Paths, np.ndarray]:  # fmt: skip
+    """Move the image point by R = r2 exp(-ln(r2/r1) u0) in direction 2 pi u1 and
+    retrace the lens subpath E S* x_m with the same modes (u: (n, 2))."""
+    cam = ctx.camera
+    R = r2 * np.exp(-np.log(r2 / r1) * u[:, 0])
+    th = 2.0 * np.pi * u[:, 1]
     raster = mx.raster + R[:, None] * np.column_stack([np.cos(th), np.sin(th)])
-    ok &= (raster[:, 0] >= 0) & (raster[:, 0] < cam.width)
+    ok = ok & (raster[:, 0] >= 0) & (raster[:, 0] < cam.width)
     ok &= (raster[:, 1] >= 0) & (raster[:, 1] < cam.height)
     o, d = camera_ray(ctx, raster)
-    Y, ok = _retrace(ctx, X, mx, rows, o, d, X.L - 2, m_, ok)
+    return _retrace(ctx, X, mx, np.arange(X.L.size), o, d, X.L - 2, m_, ok)
+
+
+def _join(ctx: SceneContext, X: Paths, Y: Paths, mx: Measure, m_: np.ndarray, ok: np.ndarray,
+          join: np.ndarray, a: np.ndarray, b: np.ndarray) -> Proposal:  # fmt: skip
+    """Finish a lens-side perturbation: lanes in ``join`` need vertex a visible from
+    b; the T ratio is the lens edge's Jacobian (the later chains' cancel)."""
+    rows = np.arange(X.L.size)
     Y.L[:] = np.where(ok, X.L, 0)
-    if np.any(ok):
-        r = rows[ok]
-        ok[r] = visible(ctx, Y, r, m_[r] - 1, m_[r])
+    if np.any(join):
+        r = rows[join]
+        ok[r] = visible(ctx, Y, r, a[r], b[r])
     Y.L[:] = np.where(ok, X.L, 0)
     my = measure(ctx, Y)
     ok &= my.lum > 0
@@ -187,16 +203,9 @@ def multichain(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, r1: floa
     """
     n, K = X.mid.shape
     rows = np.arange(n)
-    cam = ctx.camera
     m_ = lens_vertex(mx, X)
     ok = (X.L >= 3) & (m_ >= 1) & (mx.lum > 0)
-    R = r2 * np.exp(-np.log(r2 / r1) * U[:, 0])
-    th = 2.0 * np.pi * U[:, 1]
-    raster = mx.raster + R[:, None] * np.column_stack([np.cos(th), np.sin(th)])
-    ok &= (raster[:, 0] >= 0) & (raster[:, 0] < cam.width)
-    ok &= (raster[:, 1] >= 0) & (raster[:, 1] < cam.height)
-    o, d = camera_ray(ctx, raster)
-    Y, ok = _retrace(ctx, X, mx, rows, o, d, X.L - 2, m_, ok)
+    Y, ok = _move_image_point(ctx, X, mx, m_, U[:, :2], r1, r2, ok)
     cur = np.maximum(m_, 0)
     for it in range(K):
         prev_spec = mx.spec[rows, np.maximum(cur - 1, 0)] & (cur >= 1)
@@ -222,19 +231,7 @@ def multichain(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, r1: floa
     ok &= ~(mx.spec[rows, np.maximum(cur - 1, 0)] & (cur >= 1))  # ran out of iterations
     ends_on_light = cur == 0
     ok &= ~ends_on_light | (Y.light[:, 0] >= 0)
-    Y.L[:] = np.where(ok, X.L, 0)
-    join = ok & ~ends_on_light
-    if np.any(join):
-        r = rows[join]
-        ok[r] = visible(ctx, Y, r, cur[r] - 1, cur[r])
-    Y.L[:] = np.where(ok, X.L, 0)
-    my = measure(ctx, Y)
-    ok &= my.lum > 0
-    jx = _lens_jacobian(ctx, X, m_)
-    jy = _lens_jacobian(ctx, Y, m_)
-    ok &= (jy > 0) & np.isfinite(jx) & np.isfinite(jy)
-    ratio = np.where(ok, jx / np.where(ok, jy, 1.0), 0.0)
-    return Proposal(Y, my, ratio, ok)
+    return _join(ctx, X, Y, mx, m_, ok, ok & ~ends_on_light, cur - 1, cur)
 
 
 def multichain_dims(M: int) -> int:
