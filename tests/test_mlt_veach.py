@@ -28,6 +28,7 @@ from mltfarm.services.render.scene.model import (
     Conductor,
     Dielectric,
     Diffuse,
+    PointLight,
     SceneDescription,
 )
 from mltfarm.services.render.scene.model import Film as FilmDesc
@@ -44,10 +45,15 @@ def tiny(kind: str = "diffuse", M: int = M):
     shapes = [
         rect("white", (0, 0, 0), (1, 0, 0), (0, 0, -1)),
         rect("white", (0, 0.75, -1), (1, 0, 0), (0, 0.75, 0)),
-        rect("lamp", (0.2, 1.2, -0.2), (hl, 0, 0), (0, 0, hl), emission=(10, 10, 10)),
     ]
+    lights = []
+    if kind == "point":  # in view, and seen in the mirror: L E and L S E are Diracs
+        lights.append(PointLight(position=(0.1, 0.45, -0.5), intensity=(1.0, 1.0, 1.0)))
+    else:
+        shapes.append(rect("lamp", (0.2, 1.2, -0.2), (hl, 0, 0), (0, 0, hl),
+                           emission=(10, 10, 10)))  # fmt: skip
     mats = {"white": Diffuse(reflectance=(0.7, 0.7, 0.7)), "lamp": Diffuse(reflectance=(0, 0, 0))}
-    if kind in ("mirror", "mirror4"):
+    if kind in ("mirror", "mirror4", "point"):
         shapes.append(rect("spec", (-0.7, 0.5, -0.3), (0, 0.5, 0), (0, 0, 0.6)))
         mats["spec"] = Conductor()
     if kind in ("glass", "glass4"):
@@ -60,6 +66,7 @@ def tiny(kind: str = "diffuse", M: int = M):
         max_depth=M,
         materials=mats,
         shapes=shapes,
+        lights=lights,
     )
     return compile_scene(desc, Path("."))
 
@@ -130,6 +137,21 @@ def exact_starts(kind: str, M: int, n_chains: int, seed: int, pool: int = 1 << 2
     return allp.rows(pick), ess
 
 
+def bootstrap_starts(kind: str, M: int, n_chains: int, seed: int, n_boot: int = 1 << 18):
+    """Start paths from the renderer's own resampled bootstrap (for scenes whose paths
+    cannot all be made by camera walks that hit a lamp: a point light), and the
+    effective sample size of its weights."""
+    cs = tiny(kind, M)
+    s = K.RenderSettings(integrator="mlt", seed=seed, max_depth=M, chains=n_chains,
+                         bootstrap=n_boot)  # fmt: skip
+    part = K.run_bootstrap(cs, s, 0, n_boot)
+    norm = K.finish_bootstrap(cs, s, [part])
+    assert norm is not None
+    w = part.weights
+    ess = float(w.sum() ** 2 / np.sum(w**2))
+    return mlt.start_paths_of(K.context(cs, s), s, norm.chain_start, M), ess
+
+
 def chain_histogram(kind: str, weights: dict[str, float], steps: int, n_chains: int = 8192,
                     seed: int = 1, opts: dict | None = None, M: int = M
                     ) -> tuple[np.ndarray, dict]:  # fmt: skip
@@ -137,7 +159,10 @@ def chain_histogram(kind: str, weights: dict[str, float], steps: int, n_chains: 
     s = K.RenderSettings(integrator="mlt", seed=seed, max_depth=M, chains=n_chains,
                          options={"mlt_mutations": {**OFF, **weights}, **(opts or {})})  # fmt: skip
     ctx = K.context(cs, s)
-    X0, ess = exact_starts(kind, M, n_chains, seed, 1 << 21 if n_chains <= 4096 else 1 << 23)
+    if kind == "point":
+        X0, ess = bootstrap_starts(kind, M, n_chains, seed)
+    else:
+        X0, ess = exact_starts(kind, M, n_chains, seed, 1 << 21 if n_chains <= 4096 else 1 << 23)
     final: dict = {}
     counts = mlt.run_chains(ctx, s, np.arange(n_chains), np.zeros(n_chains, np.int64), steps,
                             Film(4, 4), M, final=final, start_paths=X0)  # fmt: skip
@@ -171,6 +196,10 @@ CASES = [
     ("caustic", "glass", {"bidir": 0.3, "caustic": 1.0}),
     ("lens_subpath", "glass", {"bidir": 0.3, "lens_subpath": 1.0}),
     ("multichain", "glass4", {"bidir": 0.3, "multichain": 1.0}),
+    # A point light in view and in a mirror: before measure() gave point-to-point
+    # paths (L E, L S E) f = 0, the chains piled onto them (box_diffuse: z = +236).
+    ("bidir", "point", {"bidir": 1.0}),
+    ("lens", "point", {"bidir": 0.3, "lens": 1.0}),
 ]
 SLOW_CASES = [
     ("bidir", "diffuse", {"bidir": 1.0}),
@@ -303,3 +332,24 @@ def test_units_are_pure_and_mutations_switch_off() -> None:
     assert np.array_equal(r1.film, r2.film)
     assert r1.counts["lens_proposed"] == 0 and r1.counts["lens_subpath_proposed"] == 0
     assert r1.counts["bidir_proposed"] > 0 and r1.counts["caustic_proposed"] > 0
+
+
+def test_lens_subpath_points_are_stratified_across_chains_and_uniform_per_chain() -> None:
+    from mltfarm.services.render.integrators.mlt_mutations import stratified_raster
+    from mltfarm.services.render.integrators.pss import stream_keys
+
+    n, W, H = 1000, 64, 40
+    key = stream_keys(3, 6, np.array([0]))
+    rng = np.random.default_rng(0)
+    gx = round(np.sqrt(n * W / H))
+    gy = -(-n // gx)
+    # at one step: n chains in n distinct cells of the gx x gy grid
+    p = stratified_raster(key, 5, rng.random((n, 2)), W, H)
+    cells = np.floor(p[:, 0] * gx) + gx * np.floor(p[:, 1] * gy)
+    assert np.unique(cells).size == n and np.all((p >= 0) & (p < 1))
+    # one chain over many steps: uniform over the image (chi^2 on a 10 x 10 grid)
+    steps = 20_000
+    pts = np.array([stratified_raster(key, k, rng.random((n, 2)), W, H)[17] for k in range(steps)])
+    h = np.histogram2d(pts[:, 0], pts[:, 1], bins=10, range=[[0, 1], [0, 1]])[0].ravel()
+    stat = float(((h - steps / 100) ** 2 / (steps / 100)).sum())
+    assert chi2.sf(stat, 99) > 1e-3, stat

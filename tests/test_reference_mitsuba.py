@@ -118,20 +118,9 @@ def test_matches_mitsuba_full(name, integrator, spp, seeds):
     [
         ("box_diffuse", "mmlt", 32, 12),
         ("box_diffuse", "pssmlt", 16, 8),
-        pytest.param(
-            "box_diffuse",
-            "mlt",
-            16,
-            12,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason=(  # noqa: E501
-                    "open bug, measured 2026-12-13: mlt -2.7 % red, +3.2 % blue against "
-                    "Mitsuba, luminance blocks up to z = 41 (area + point light); +11 % blue "
-                    "before the fix for fresh delta-light vertices. cornell converges."
-                ),
-            ),
-        ),
+        # mlt: -2.7 % red, +3.2 % blue (luminance blocks z = 41) until measure() gave
+        # point-to-point paths (the point light seen by the pinhole) f = 0.
+        ("box_diffuse", "mlt", 16, 12),
     ],
 )
 def test_mlt_family_matches_mitsuba(name, integrator, mpp, seeds):

@@ -26,10 +26,14 @@ image = film * b * pixels / mutations (kernel.assemble). A mutation that fails
 surface, leaving the image, ...) is a rejection; non-finite proposals are
 rejected and counted in counts["nonfinite"].
 
-Not implemented: Veach's / Mitsuba's ``separateDirect`` (direct lighting by a
-non-Metropolis estimator), and stratified image points for the lens subpath
-mutation (it draws them uniformly, which is correct but not stratified). A chain
-never deletes a point/spot light vertex (see mlt_mutations), so chains do not move
+* ``options["mlt_stratify_lens_subpath"]`` (default True): the lens subpath
+  mutation's image points are stratified across the chains of a unit at each step
+  (:func:`mlt_mutations.stratified_raster`; each chain's own points stay i.i.d.
+  uniform, so nothing about a single chain changes but the numbers it draws).
+* ``options["separate_direct"]``: paths of 1-2 edges come from a path tracer
+  (Veach's and Mitsuba's ``separateDirect``; :mod:`mlt_common`).
+
+A chain never deletes a point/spot light vertex (see mlt_mutations), so chains do not move
 between delta lights; with chains started in proportion to f this costs variance,
 not bias.
 """
@@ -45,7 +49,7 @@ from . import mlt_mutations as mm
 from . import mlt_perturb as mp
 from .common import SceneContext
 from .mlt_path import Measure, Paths, measure
-from .pss import DOMAIN_CHAIN, stream_keys, uniforms
+from .pss import DOMAIN_CHAIN, DOMAIN_LENS_STRATA, stream_keys, uniforms
 from .subpath import camera_dims, camera_subpaths, light_dims, light_subpaths
 
 MUTATIONS = ("bidir", "lens", "caustic", "multichain", "lens_subpath")
@@ -144,6 +148,9 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     mth1 = float(opts.get("mlt_multichain_theta1", th1))
     mth2 = float(opts.get("mlt_multichain_theta2", th2))
     keys = stream_keys(s.seed, DOMAIN_CHAIN, chains)
+    # one permutation stream per unit: a unit's chains are fixed, so is this key
+    strata_key = stream_keys(s.seed, DOMAIN_LENS_STRATA, chains[:1])
+    stratify = bool(opts.get("mlt_stratify_lens_subpath", True)) and chains.size > 1
     D = 2 + max(mm.bidir_dims(M), mm.lens_subpath_dims(M), mp.multichain_dims(M))
     # ---- chain state --------------------------------------------------------------
     X = start_paths_of(ctx, s, start, M) if start_paths is None else start_paths.copy()
@@ -175,6 +182,10 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             if name == "bidir":
                 prop = mm.bidirectional(ctx, Xs, ms, Us, M)
             elif name == "lens_subpath":
+                if stratify:
+                    Us = Us.copy()
+                    Us[:, 0:2] = mm.stratified_raster(strata_key, step, u[:, 2:4], ctx.camera.width,
+                                                      ctx.camera.height)[idx]  # fmt: skip
                 prop = mm.lens_subpath(ctx, Xs, ms, Us, M)
             elif name == "lens":
                 prop = mp.lens(ctx, Xs, ms, Us, r1, r2)

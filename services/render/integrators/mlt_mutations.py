@@ -37,6 +37,7 @@ from ..sampling import square_to_cosine_hemisphere, square_to_uniform_cone, squa
 from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
 from .common import RADIANCE, SceneContext, to_local, to_world
 from .mlt_path import _EPS_T, Measure, Paths, dot, is_delta_light, measure, unit
+from .pss import uniforms
 
 
 @dataclass
@@ -374,13 +375,34 @@ def lens_vertex(m: Measure, P: Paths) -> np.ndarray:
     return out
 
 
+def stratified_raster(key: np.ndarray, step: int, jitter: np.ndarray, width: int, height: int
+                      ) -> np.ndarray:  # fmt: skip
+    """(n, 2) unit-square image points for n chains at one step, stratified *across*
+    the chains: a grid of G >= n cells, cell perm[c] for chain c (perm a fresh uniform
+    permutation per step from the 1-element stream ``key``), jittered by the chain's
+    own uniforms ``jitter`` (n, 2).
+
+    Each chain's point is uniform over the image and independent from step to step
+    (its cell is uniform on the G cells, its jitter uniform in the cell), so every
+    chain alone is the unstratified mutation exactly (same T, no bias); only the
+    n chains' points at one step are spread over the image, Veach 11.4.4's aim.
+    """
+    n = jitter.shape[0]
+    gx = max(1, int(round(np.sqrt(n * width / max(height, 1)))))
+    gy = -(-n // gx)
+    perm = np.argsort(uniforms(key, step, gx * gy)[0], kind="stable")[:n]
+    cx, cy = perm % gx, perm // gx
+    return np.column_stack([(cx + jitter[:, 0]) / gx, (cy + jitter[:, 1]) / gy])
+
+
 def lens_subpath_dims(M: int) -> int:
     return 2 + 3 * (M + 1)
 
 
 def lens_subpath(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: int) -> Proposal:
-    """Regenerate the lens subpath E S* D: a fresh image point, traced through
-    specular bounces to the first non-specular vertex z, joined to x_{m-1}."""
+    """Regenerate the lens subpath E S* D: a fresh image point (U[:, 0:2], uniform on
+    the unit square), traced through specular bounces to the first non-specular
+    vertex z, joined to x_{m-1}."""
     n, K = X.mid.shape
     rows = np.arange(n)
     m_ = lens_vertex(mx, X)  # the lens subpath is x_m .. x_{L-1}

@@ -220,6 +220,14 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
     d_cam = -w[rows, last]
     px, py, inside = cam.raster_of_direction(d_cam)
     ok &= inside
+    # A delta light joined to the pinhole by nothing but specular vertices (L = 2, or
+    # L S* E) is a point-to-point path: it carries a Dirac in the image, which no
+    # renderer (nor our BDPT) counts. Its f~ would be finite but w.r.t. a counting
+    # measure, an atom the chains would pile onto (box_diffuse: the point light's
+    # image block z = +236 before this).
+    idx = np.arange(K)[None, :]
+    interior = (idx >= 1) & (idx < L[:, None] - 1)
+    ok &= ~(dl0 & ~np.any(interior & ~spec, axis=1))
     F = np.where((ok & np.isfinite(F).all(axis=1) & (F.min(axis=1) >= 0))[:, None], F, 0.0)
     pixel = np.where(ok & (F.max(axis=1) > 0), cam.pixel_index(px, py), -1)
     raster = np.column_stack([px, py])

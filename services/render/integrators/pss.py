@@ -26,6 +26,7 @@ _ONE_MINUS_EPS = np.nextafter(1.0, 0.0)
 # Domains keep the key spaces of different kinds of streams apart.
 DOMAIN_BOOTSTRAP = 1
 DOMAIN_CHAIN = 2
+DOMAIN_LENS_STRATA = 6  # mlt: the lens subpath mutation's per-unit image strata
 
 
 def mix64(x: np.ndarray) -> np.ndarray:
