@@ -30,6 +30,7 @@ from mltfarm.services.render.scene.model import (
     Diffuse,
     PointLight,
     SceneDescription,
+    SpotLight,
 )
 from mltfarm.services.render.scene.model import Film as FilmDesc
 from scipy.stats import chi2
@@ -49,6 +50,9 @@ def tiny(kind: str = "diffuse", M: int = M):
     lights = []
     if kind == "point":  # in view, and seen in the mirror: L E and L S E are Diracs
         lights.append(PointLight(position=(0.1, 0.45, -0.5), intensity=(1.0, 1.0, 1.0)))
+    elif kind in ("spot", "spot_diffuse"):  # through a glass sheet onto the floor: L S D E caustics
+        lights.append(SpotLight(to_world=look_at((0.2, 1.2, -0.2), (0.0, 0.0, -0.3), (0, 0, 1)),
+                                intensity=(3.0, 3.0, 3.0), cutoff_angle=35.0, beam_width=25.0))
     else:
         shapes.append(rect("lamp", (0.2, 1.2, -0.2), (hl, 0, 0), (0, 0, hl),
                            emission=(10, 10, 10)))  # fmt: skip
@@ -56,7 +60,7 @@ def tiny(kind: str = "diffuse", M: int = M):
     if kind in ("mirror", "mirror4", "point"):
         shapes.append(rect("spec", (-0.7, 0.5, -0.3), (0, 0.5, 0), (0, 0, 0.6)))
         mats["spec"] = Conductor()
-    if kind in ("glass", "glass4"):
+    if kind in ("glass", "glass4", "spot"):
         shapes.append(rect("spec", (0.0, 0.6, -0.2), (0.6, 0, 0), (0, 0, 0.5)))
         mats["spec"] = Dielectric(int_ior=1.5, ext_ior=1.0)
     desc = SceneDescription(
@@ -159,7 +163,7 @@ def chain_histogram(kind: str, weights: dict[str, float], steps: int, n_chains: 
     s = K.RenderSettings(integrator="mlt", seed=seed, max_depth=M, chains=n_chains,
                          options={"mlt_mutations": {**OFF, **weights}, **(opts or {})})  # fmt: skip
     ctx = K.context(cs, s)
-    if kind == "point":
+    if kind in ("point", "spot", "spot_diffuse"):
         X0, ess = bootstrap_starts(kind, M, n_chains, seed)
     else:
         X0, ess = exact_starts(kind, M, n_chains, seed, 1 << 21 if n_chains <= 4096 else 1 << 23)
@@ -200,6 +204,10 @@ CASES = [
     # paths (L E, L S E) f = 0, the chains piled onto them (box_diffuse: z = +236).
     ("bidir", "point", {"bidir": 1.0}),
     ("lens", "point", {"bidir": 0.3, "lens": 1.0}),
+    # A spot light through glass (L S D E): f~ had a spurious cos at D (chi2 53 / 13
+    # dof with bidir alone; egg mlt's caustic block was 11 % dark, z = -7).
+    ("bidir", "spot", {"bidir": 1.0}),
+    ("caustic", "spot", {"bidir": 0.3, "caustic": 1.0}),
 ]
 SLOW_CASES = [
     ("bidir", "diffuse", {"bidir": 1.0}),

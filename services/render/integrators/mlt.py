@@ -30,6 +30,9 @@ rejected and counted in counts["nonfinite"].
   mutation's image points are stratified across the chains of a unit at each step
   (:func:`mlt_mutations.stratified_raster`; each chain's own points stay i.i.d.
   uniform, so nothing about a single chain changes but the numbers it draws).
+* ``options["mlt_select_applicable"]`` (default True): pick among the mutations
+  whose structural preconditions the path meets (:func:`applicable`); False picks
+  by the weights alone, and an inapplicable pick is a rejection.
 * ``options["separate_direct"]``: paths of 1-2 edges come from a path tracer
   (Veach's and Mitsuba's ``separateDirect``; :mod:`mlt_common`).
 
@@ -64,6 +67,32 @@ def mutation_weights(s: Any) -> np.ndarray:
         bad = dict(zip(MUTATIONS, w, strict=True))
         raise ValueError(f"mlt: bad mutation weights {bad} (bidir must be > 0)")
     return w / w.sum()
+
+
+def applicable(ctx: SceneContext, P: Paths, m: Measure) -> np.ndarray:
+    """(n, 5) bool, in MUTATIONS order: the structural preconditions each mutation
+    checks before it draws anything (Mitsuba 0.6's "suitability").
+
+    A chain picks among the applicable mutations only, so e.g. a pool path
+    L S D S E (seen through the water) never wastes a step on a lens or caustic
+    perturbation that must fail. Correct for any deterministic rule, because the
+    acceptance ratio carries P(kind | y) / P(kind | x) (0 if y could not pick it).
+    """
+    n, K = P.mid.shape
+    rows = np.arange(n)
+    live = (P.L >= 3) & (m.lum > 0)
+    m_ = mm.lens_vertex(m, P)
+    lens_ok = live & (m_ >= 1) & mm.nonspec(ctx, P, rows, np.maximum(m_ - 1, 0))
+    z = np.clip(P.L - 2, 0, K - 1)
+    caustic_ok = live & ~m.spec[rows, z]  # c >= 0 always: vertex 0 is non-specular
+    multi_ok = live & (m_ >= 1)
+    return np.column_stack([np.ones(n, bool), lens_ok, caustic_ok, multi_ok, lens_ok])
+
+
+def selection_probs(probs: np.ndarray, app: np.ndarray) -> np.ndarray:
+    """(n, 5) P(kind | path): the weights renormalized over the applicable kinds."""
+    w = probs[None, :] * app
+    return w / w.sum(axis=1, keepdims=True)
 
 
 def start_paths_of(ctx: SceneContext, s: Any, index: np.ndarray, M: int) -> Paths:
@@ -151,6 +180,7 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     # one permutation stream per unit: a unit's chains are fixed, so is this key
     strata_key = stream_keys(s.seed, DOMAIN_LENS_STRATA, chains[:1])
     stratify = bool(opts.get("mlt_stratify_lens_subpath", True)) and chains.size > 1
+    select = bool(opts.get("mlt_select_applicable", True))
     D = 2 + max(mm.bidir_dims(M), mm.lens_subpath_dims(M), mp.multichain_dims(M))
     # ---- chain state --------------------------------------------------------------
     X = start_paths_of(ctx, s, start, M) if start_paths is None else start_paths.copy()
@@ -161,13 +191,20 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     for k in MUTATIONS:
         counts[f"{k}_proposed"] = 0.0
         counts[f"{k}_accepted"] = 0.0
+        counts[f"{k}_failed"] = 0.0  # no valid proposal (rejected before the ratio)
     n = chains.size
     from .mlt_common import min_edges
 
     min_vertices = min_edges(s)  # a path of L vertices has L - 1 edges
     for step in range(n_mutations):
         u = uniforms(keys, step, D)
-        kind = np.minimum(np.searchsorted(cdf, u[:, 0] * cdf[-1], side="right"), len(cdf) - 1)
+        if select:
+            px = selection_probs(probs, applicable(ctx, X, mx))
+            c = np.cumsum(px, axis=1)
+            kind = np.minimum((c <= u[:, :1] * c[:, -1:]).sum(axis=1), len(MUTATIONS) - 1)
+        else:
+            kind = np.minimum(np.searchsorted(cdf, u[:, 0] * cdf[-1], side="right"),
+                              len(cdf) - 1)  # fmt: skip
         Y = X.copy()
         my = _rows_measure(mx, np.arange(n))
         my.F = np.zeros_like(mx.F)
@@ -199,7 +236,12 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             _merge_measure(my, idx, prop.my)
             ratio[idx], ok[idx] = prop.ratio, prop.ok
             counts[f"{name}_proposed"] += float(idx.size)
+            counts[f"{name}_failed"] += float(np.count_nonzero(~(prop.ok & (prop.my.lum > 0))))
         ok &= min_vertices < Y.L  # separate_direct: the chains carry no short paths
+        if select and np.any(ok):
+            r = np.nonzero(ok)[0]
+            py = selection_probs(probs, applicable(ctx, Y.rows(r), _rows_measure(my, r)))
+            ratio[r] *= py[np.arange(r.size), kind[r]] / px[r, kind[r]]
         I_x = mx.lum
         I_y = np.where(ok, my.lum, 0.0)
         bad = ~np.isfinite(I_y) | ~np.isfinite(ratio)

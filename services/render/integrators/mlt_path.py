@@ -23,7 +23,8 @@ segments divided by the same J:
   cosines of the segment's end edges (etendue: J(a->b) = E cos_b / cos_a J(b->a)).
 
 If a is a delta light the segment is divided by J(a->b) instead (it can only be
-traced from a), which uses importance-mode coefficients (f~ / E) and no factor.
+traced from a), which uses importance-mode coefficients (f~ / E), no factor, and no
+cosine at b (J(a->b) = d omega_a / dA_b holds it).
 Ratios f(y) T(y->x) / (f(x) T(x->y)) are unchanged as long as every new specular
 segment is traced, never connected, which all mutations here guarantee.
 
@@ -202,6 +203,9 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
         if i < K - 1:
             sp = live & spec[:, i]
             F *= np.where(sp[:, None], coef[:, i], 1.0)
+            # the far end of a delta light's specular chain: f / J(a->b) has no cos
+            # there (J(a->b) = d omega_a / dA_b holds it), unlike f / J(b->a)
+            dl_end = in_dl_chain & live & ~spec[:, i] & (i >= 2)
             in_dl_chain &= sp | ~live
             F /= np.where(sp & in_dl_chain, scale[:, i], 1.0)[:, None]
             ds = live & ~spec[:, i]
@@ -211,7 +215,8 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
                 ns = P.ns[idx, i]
                 frame = Frame(ns)
                 f = bsdfs.eval(mt, P.mid[idx, i], frame.to_local(wo), frame.to_local(wi), RADIANCE)
-                F[idx] *= f * np.abs(dot(ns, wi))[:, None]
+                cos_in = np.where(dl_end[idx], 1.0, np.abs(dot(ns, wi)))
+                F[idx] *= f * cos_in[:, None]
         if np.any(is_cam):
             idx = rows[is_cam]
             F[idx] *= cam.pdf_direction(-w[idx, i - 1])[:, None]  # We cos = 1 / (A cos^3)
