@@ -290,15 +290,26 @@ def builtin_scene(name: str):
 
 
 def test_tiny_image_matches_bdpt() -> None:
+    """The whole pipeline (bootstrap, chain starts, all mutations, splats, assemble)
+    on the glass scene: every pixel within 4 sigma of BDPT's, sigma measured from 6
+    independent runs (a single run's dim pixels are heavy-tailed: seed 3 alone has
+    pixel 1 12 % low, seed 4 3 % high)."""
+    import mlt_helpers as mh
+
     cs = tiny("glass")
-    img, counts, _ = _render(cs, "mlt", mpp=32768, chains=2048, bootstrap=1 << 16, seed=3)
-    ref = reference_bins("glass").sum(axis=1)  # per-sample luminance over the image
-    lum = img.reshape(-1, 3) @ LUM
-    assert counts["nonfinite"] == 0
-    assert abs(lum.mean() / (ref.mean() * ref.size) - 1) < 0.02
-    bright = ref > 0.1 * ref.max()
-    rel = (lum / lum.mean()) / (ref / ref.mean())
-    assert np.all(np.abs(rel[bright] - 1) < 0.1), np.round(rel, 3)
+    imgs, nonfinite = [], 0.0
+    for seed in range(1, 7):
+        img, counts, _ = _render(cs, "mlt", mpp=8192, chains=2048, bootstrap=1 << 16, seed=seed)
+        imgs.append(img.reshape(-1, 3) @ LUM)
+        nonfinite += counts["nonfinite"]
+    lum = np.array(imgs)  # (runs, pixels)
+    ref = reference_bins("glass").sum(axis=1) * lum.shape[1]  # per-pixel luminance
+    assert nonfinite == 0
+    assert abs(lum.mean() / ref.mean() - 1) < 0.02
+    se = lum.std(axis=0, ddof=1) / np.sqrt(lum.shape[0])
+    z = (lum.mean(axis=0) - ref) / se
+    lim = mh.t_limit(mh.P_4SIGMA, np.full(z.shape, lum.shape[0] - 1.0))
+    assert np.all(np.abs(z) < lim), np.round(z, 2)
 
 
 @pytest.mark.parametrize("scene", ["egg", "pool"])
