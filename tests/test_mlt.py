@@ -234,11 +234,9 @@ def test_mmlt_pbrt_chain_starts_converge_to_pt():
     ("cornell", "pssmlt", dict(width=64, height=64, max_depth=6), "pt", 8),
     pytest.param("egg", "mmlt", dict(width=32, height=32, max_depth=5), "bdpt", 12, marks=CI),
     ("egg", "pssmlt", dict(width=32, height=32, max_depth=5), "bdpt", 8),
-    pytest.param("egg", "mlt", dict(width=32, height=32, max_depth=5), "bdpt", 8,
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "measured 2026-12-13: mean -0.41% +- 0.29%, but block (2, 4) blue "
-                     "0.00033 vs BDPT 0.00178 (z = -7.4): a dark block that only rare "
-                     "caustic paths light is undersampled by 512 chains of 64 mutations"))),
+    # mlt's caustic block (4, 5) was 11 % dark (z = -7 at 256 mutations per pixel) until
+    # f~ lost a spurious cosine at the end of the spot light's glass chain (mlt_path).
+    ("egg", "mlt", dict(width=32, height=32, max_depth=5), "bdpt", 8),
 ])  # fmt: skip
 def test_mlt_converges_slow(key, integrator, size, ref, k):
     ref_kw = dict(spp=128) if ref == "pt" else dict(spp=32)

@@ -51,8 +51,14 @@ def tiny(kind: str = "diffuse", M: int = M):
     if kind == "point":  # in view, and seen in the mirror: L E and L S E are Diracs
         lights.append(PointLight(position=(0.1, 0.45, -0.5), intensity=(1.0, 1.0, 1.0)))
     elif kind in ("spot", "spot_diffuse"):  # through a glass sheet onto the floor: L S D E caustics
-        lights.append(SpotLight(to_world=look_at((0.2, 1.2, -0.2), (0.0, 0.0, -0.3), (0, 0, 1)),
-                                intensity=(3.0, 3.0, 3.0), cutoff_angle=35.0, beam_width=25.0))
+        lights.append(
+            SpotLight(
+                to_world=look_at((0.2, 1.2, -0.2), (0.0, 0.0, -0.3), (0, 0, 1)),
+                intensity=(3.0, 3.0, 3.0),
+                cutoff_angle=35.0,
+                beam_width=25.0,
+            )
+        )
     else:
         shapes.append(rect("lamp", (0.2, 1.2, -0.2), (hl, 0, 0), (0, 0, hl),
                            emission=(10, 10, 10)))  # fmt: skip
