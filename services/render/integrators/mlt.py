@@ -82,7 +82,7 @@ def applicable(ctx: SceneContext, P: Paths, m: Measure) -> np.ndarray:
     rows = np.arange(n)
     live = (P.L >= 3) & (m.lum > 0)
     m_ = mm.lens_vertex(m, P)
-    lens_ok = live & (m_ >= 1) & mm.nonspec(ctx, P, rows, np.maximum(m_ - 1, 0))
+    lens_ok = live & mm.lens_applicable(ctx, P, m_)
     z = np.clip(P.L - 2, 0, K - 1)
     caustic_ok = live & ~m.spec[rows, z]  # c >= 0 always: vertex 0 is non-specular
     multi_ok = live & (m_ >= 1)
@@ -185,6 +185,7 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     # ---- chain state --------------------------------------------------------------
     X = start_paths_of(ctx, s, start, M) if start_paths is None else start_paths.copy()
     mx = measure(ctx, X)
+    app_x = applicable(ctx, X, mx) if select else None  # (n, 5) mutations X can take
     # -------------------------------------------------------------------------------
     counts: dict[str, float] = {"mutations": 0.0, "accepted": 0.0, "nonfinite": 0.0,
                                 "zero_start": float(np.sum(mx.lum <= 0))}  # fmt: skip
@@ -198,8 +199,8 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     min_vertices = min_edges(s)  # a path of L vertices has L - 1 edges
     for step in range(n_mutations):
         u = uniforms(keys, step, D)
-        if select:
-            px = selection_probs(probs, applicable(ctx, X, mx))
+        if app_x is not None:
+            px = selection_probs(probs, app_x)
             c = np.cumsum(px, axis=1)
             kind = np.minimum((c <= u[:, :1] * c[:, -1:]).sum(axis=1), len(MUTATIONS) - 1)
         else:
@@ -219,8 +220,7 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             if name == "bidir":
                 prop = mm.bidirectional(ctx, Xs, ms, Us, M)
             elif name == "lens_subpath":
-                if stratify:
-                    Us = Us.copy()
+                if stratify:  # Us is a copy already (fancy indexing)
                     Us[:, 0:2] = mm.stratified_raster(strata_key, step, u[:, 2:4], ctx.camera.width,
                                                       ctx.camera.height)[idx]  # fmt: skip
                 prop = mm.lens_subpath(ctx, Xs, ms, Us, M)
@@ -236,12 +236,13 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             _merge_measure(my, idx, prop.my)
             ratio[idx], ok[idx] = prop.ratio, prop.ok
             counts[f"{name}_proposed"] += float(idx.size)
-            counts[f"{name}_failed"] += float(np.count_nonzero(~(prop.ok & (prop.my.lum > 0))))
+            counts[f"{name}_failed"] += float(np.count_nonzero(~prop.ok))
         ok &= min_vertices < Y.L  # separate_direct: the chains carry no short paths
-        if select and np.any(ok):
-            r = np.nonzero(ok)[0]
-            py = selection_probs(probs, applicable(ctx, Y.rows(r), _rows_measure(my, r)))
-            ratio[r] *= py[np.arange(r.size), kind[r]] / px[r, kind[r]]
+        if app_x is not None:  # rows are independent: Y's failed rows are harmless
+            app_y = applicable(ctx, Y, my)
+            py = selection_probs(probs, app_y)
+            lanes = np.arange(n)
+            ratio = np.where(ok, ratio * (py[lanes, kind] / px[lanes, kind]), ratio)
         I_x = mx.lum
         I_y = np.where(ok, my.lum, 0.0)
         bad = ~np.isfinite(I_y) | ~np.isfinite(ratio)
@@ -263,6 +264,8 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
         if ia.size:
             X.assign(ia, Y.rows(ia))
             _merge_measure(mx, ia, _rows_measure(my, ia))
+            if app_x is not None:
+                app_x[ia] = app_y[ia]
         counts["mutations"] += float(n)
         counts["accepted"] += float(ia.size)
         for ki, name in enumerate(MUTATIONS):

@@ -395,6 +395,14 @@ def stratified_raster(key: np.ndarray, step: int, jitter: np.ndarray, width: int
     return np.column_stack([(cx + jitter[:, 0]) / gx, (cy + jitter[:, 1]) / gy])
 
 
+def lens_applicable(ctx: SceneContext, P: Paths, m_: np.ndarray) -> np.ndarray:
+    """(n,) the lens subpath x_m .. x_{L-1} (m_ from :func:`lens_vertex`) can be
+    replaced: the path has a diffuse vertex to move and x_{m-1} to join it to
+    (the lens perturbation's and the lens subpath mutation's precondition)."""
+    rows = np.arange(P.L.size)
+    return (P.L >= 3) & (m_ >= 1) & nonspec(ctx, P, rows, np.maximum(m_ - 1, 0))
+
+
 def lens_subpath_dims(M: int) -> int:
     return 2 + 3 * (M + 1)
 
@@ -406,8 +414,7 @@ def lens_subpath(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: int
     n, K = X.mid.shape
     rows = np.arange(n)
     m_ = lens_vertex(mx, X)  # the lens subpath is x_m .. x_{L-1}
-    ok = (X.L >= 3) & (m_ >= 1)
-    ok &= nonspec(ctx, X, rows, np.maximum(m_ - 1, 0))
+    ok = lens_applicable(ctx, X, m_)
     raster = np.column_stack([U[:, 0] * ctx.camera.width, U[:, 1] * ctx.camera.height])
     o, d = camera_ray(ctx, raster)
     limit = np.where(ok, M - m_, 0)  # new path: m kept + walk + camera <= M + 1

@@ -230,9 +230,7 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
     # renderer (nor our BDPT) counts. Its f~ would be finite but w.r.t. a counting
     # measure, an atom the chains would pile onto (box_diffuse: the point light's
     # image block z = +236 before this).
-    idx = np.arange(K)[None, :]
-    interior = (idx >= 1) & (idx < L[:, None] - 1)
-    ok &= ~(dl0 & ~np.any(interior & ~spec, axis=1))
+    ok &= ~(dl0 & (spec.sum(axis=1) == np.maximum(L - 2, 0)))  # every interior specular
     F = np.where((ok & np.isfinite(F).all(axis=1) & (F.min(axis=1) >= 0))[:, None], F, 0.0)
     pixel = np.where(ok & (F.max(axis=1) > 0), cam.pixel_index(px, py), -1)
     raster = np.column_stack([px, py])

@@ -24,7 +24,7 @@ import numpy as np
 from ..accel import offset_ray_origin
 from ..frame import coordinate_system
 from .common import SceneContext
-from .mlt_mutations import Proposal, camera_ray, lens_vertex, nonspec, visible, walk
+from .mlt_mutations import Proposal, camera_ray, lens_applicable, lens_vertex, visible, walk
 from .mlt_path import Measure, Paths, dot, is_delta_light, measure, unit
 
 
@@ -73,11 +73,8 @@ def lens(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, r1: float, r2:
          ) -> Proposal:  # fmt: skip
     """Perturb the image point by R = r2 exp(-ln(r2/r1) u) in a uniform direction and
     retrace the lens subpath E S* D with the same modes; z joins x_{m-1}."""
-    n, K = X.mid.shape
-    rows = np.arange(n)
     m_ = lens_vertex(mx, X)
-    ok = (X.L >= 3) & (m_ >= 1) & (mx.lum > 0)
-    ok &= nonspec(ctx, X, rows, np.maximum(m_ - 1, 0))
+    ok = lens_applicable(ctx, X, m_) & (mx.lum > 0)
     Y, ok = _move_image_point(ctx, X, mx, m_, U[:, :2], r1, r2, ok)
     return _join(ctx, X, Y, mx, m_, ok, ok.copy(), m_ - 1, m_)
 
