@@ -64,8 +64,9 @@ def _render_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--sigma", type=float, help="Gaussian small steps of this size (pbrt-v4)")
     g.add_argument(
         "--separate-direct",
-        action="store_true",
-        help="mmlt/mlt: paths of 1-2 edges from a path tracer, not the chains",
+        action=argparse.BooleanOptionalAction,
+        help="mmlt/mlt: paths of 1-2 edges from a path tracer, not the chains (default: "
+        "mlt when every light is a point or spot light)",
     )
     g.add_argument("--direct-spp", type=int, help="samples per pixel for --separate-direct")
     g.add_argument(
@@ -151,8 +152,8 @@ def _params(args: argparse.Namespace):
         options["kelemen_weights"] = True
     if getattr(args, "sigma", None) is not None:
         options["sigma"] = args.sigma
-    if getattr(args, "separate_direct", False):
-        options["separate_direct"] = True
+    if getattr(args, "separate_direct", None) is not None:
+        options["separate_direct"] = args.separate_direct
     for key in ("direct_spp", "chain_starts"):
         if getattr(args, key, None) is not None:
             options[key] = getattr(args, key)

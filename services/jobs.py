@@ -78,8 +78,10 @@ class MltOptions(BaseModel):
     )
     kelemen_weights: bool = Field(False, description="pssmlt/mmlt: Kelemen's large-step weights")
     sigma: float | None = Field(None, gt=0, lt=1, description="Gaussian small steps (pbrt-v4)")
-    separate_direct: bool = Field(
-        False, description="mmlt/mlt: paths of 1-2 edges from a path tracer, not the chains"
+    separate_direct: bool | None = Field(
+        None,
+        description="mmlt/mlt: paths of 1-2 edges from a path tracer, not the chains "
+        "(default: mlt when every light is a point or spot light)",
     )
     direct_spp: int | None = Field(None, ge=1, le=4096, description="separate_direct spp (16)")
     chain_starts: Literal["stratified", "pbrt"] = Field(
@@ -98,8 +100,8 @@ class MltOptions(BaseModel):
             out["kelemen_weights"] = True
         if self.sigma is not None:
             out["sigma"] = self.sigma
-        if self.separate_direct:
-            out["separate_direct"] = True
+        if self.separate_direct is not None:
+            out["separate_direct"] = self.separate_direct
         if self.direct_spp is not None:
             out["direct_spp"] = self.direct_spp
         if self.chain_starts != "stratified":
@@ -119,7 +121,9 @@ class RenderParams(BaseModel):
     integrator: Literal["pt", "bdpt", "pssmlt", "mmlt", "mlt"] = "pt"
     spp: int = Field(16, ge=1, le=1 << 24, description="pt/bdpt samples per pixel")
     mpp: float = Field(16.0, gt=0, le=1e7, description="MLT mutations per pixel")
-    chains: int = Field(2048, ge=1, le=1 << 24, description="MLT chains")
+    chains: int | None = Field(
+        None, ge=1, le=1 << 24, description="MLT chains (default: 16384 for mlt, 2048 otherwise)"
+    )
     bootstrap: int = Field(100_000, ge=1, le=1 << 30, description="MLT bootstrap samples")
     p_large: float = Field(0.3, ge=0.0, le=1.0)
     seed: int = Field(0, ge=0, le=2**63 - 1)
@@ -154,7 +158,7 @@ def check_limits(p: RenderParams, scene_w: int, scene_h: int, fs: FarmSettings) 
                 f"{p.mpp:g} mutations per pixel at {w}x{h} = {p.mpp * w * h:.3g} mutations is"
                 f" over the limit ({fs.max_mpp:g} per pixel, {fs.max_mutations:.3g} in all)"
             )
-        if p.chains > fs.max_chains:
+        if p.chains is not None and p.chains > fs.max_chains:
             raise LimitError(f"{p.chains} chains is over the limit ({fs.max_chains})")
         if p.bootstrap > fs.max_bootstrap:
             raise LimitError(f"bootstrap {p.bootstrap} is over the limit ({fs.max_bootstrap})")

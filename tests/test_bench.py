@@ -160,3 +160,25 @@ def test_quick_benchmark_converges_at_the_expected_rate(tmp_path) -> None:
     msg = "; ".join(f"{s['scene']}/{s['integrator']} {s['slope_work']:+.2f}" for s in slopes)
     assert rc == 0, f"slope check failed (margin {margin:.2f}): {msg}"
     assert all(s["slope_work"] <= -1 + margin for s in slopes), msg
+
+
+def test_set_overrides_parse_fields_and_options() -> None:
+    o = bench.overrides(["chains=4096", "options.separate_direct=true",
+                         'options.mlt_mutations={"bidir": 1, "caustic": 0}'])  # fmt: skip
+    mutations = {"bidir": 1, "caustic": 0}
+    assert o == {"chains": 4096, "options": {"separate_direct": True, "mlt_mutations": mutations}}
+    s = kernel.RenderSettings(integrator="mlt", **o)
+    assert s.chains == 4096 and s.options["separate_direct"] is True
+    with pytest.raises(SystemExit, match="not a render setting"):
+        bench.overrides(["chain=4"])
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        bench.overrides(["chains"])
+
+
+def test_default_chains_follow_the_integrator() -> None:
+    from mltfarm.services.render.integrators import mlt_common
+
+    mlt = kernel.RenderSettings(integrator="mlt")
+    assert mlt.chains == kernel.default_chains("mlt") == 2 * mlt_common.chains_per_unit(mlt)
+    assert kernel.RenderSettings(integrator="pssmlt").chains == 2048
+    assert kernel.RenderSettings(integrator="mlt", chains=5).chains == 5

@@ -356,3 +356,16 @@ def test_units_in_any_order_and_in_two_processes_give_a_bitwise_identical_image(
         f"\nmmlt image mean {results['mmlt'].img.mean():.6g}, "
         f"pssmlt {results['pssmlt'].img.mean():.6g}: bitwise equal across orders/processes"
     )
+
+
+def test_separate_direct_is_on_by_default_for_mlt_with_only_delta_lights():
+    from mltfarm.services.render.integrators.mlt_common import separate_direct
+
+    egg, pool = mh.scene("egg"), mh.scene("pool")  # a spot light; an area light
+    assert separate_direct(kernel.RenderSettings(integrator="mlt"), egg)
+    assert not separate_direct(kernel.RenderSettings(integrator="mlt"), pool)
+    assert not separate_direct(kernel.RenderSettings(integrator="mmlt"), egg)
+    off = kernel.RenderSettings(integrator="mlt", options={"separate_direct": False})
+    on = kernel.RenderSettings(integrator="mlt", options={"separate_direct": True})
+    assert not separate_direct(off, egg) and separate_direct(on, pool)
+    assert kernel.plan(egg, kernel.RenderSettings(integrator="mlt", mpp=1)).n_units > 2

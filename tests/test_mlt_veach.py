@@ -59,11 +59,14 @@ def tiny(kind: str = "diffuse", M: int = M):
                 beam_width=25.0,
             )
         )
+    elif kind == "lamp":  # an area lamp in view and seen in the mirror: E L and E S L
+        shapes.append(rect("lamp", (-0.4, 0.4, -0.8), (0.3, 0, 0), (0, 0.3, 0),
+                           emission=(10, 10, 10)))  # fmt: skip
     else:
         shapes.append(rect("lamp", (0.2, 1.2, -0.2), (hl, 0, 0), (0, 0, hl),
                            emission=(10, 10, 10)))  # fmt: skip
     mats = {"white": Diffuse(reflectance=(0.7, 0.7, 0.7)), "lamp": Diffuse(reflectance=(0, 0, 0))}
-    if kind in ("mirror", "mirror4", "point"):
+    if kind in ("mirror", "mirror4", "point", "lamp"):
         shapes.append(rect("spec", (-0.7, 0.5, -0.3), (0, 0.5, 0), (0, 0, 0.6)))
         mats["spec"] = Conductor()
     if kind in ("glass", "glass4", "spot"):
@@ -72,7 +75,7 @@ def tiny(kind: str = "diffuse", M: int = M):
     desc = SceneDescription(
         name=f"tiny-{kind}",
         camera=Camera(to_world=look_at((0, 1.4, 2.5), (0, 0.3, -0.3), (0, 1, 0)), fov=50.0),
-        film=FilmDesc(width=4, height=4),
+        film=FilmDesc(width=8, height=8) if kind == "lamp" else FilmDesc(width=4, height=4),
         max_depth=M,
         materials=mats,
         shapes=shapes,
@@ -153,7 +156,7 @@ def bootstrap_starts(kind: str, M: int, n_chains: int, seed: int, n_boot: int = 
     effective sample size of its weights."""
     cs = tiny(kind, M)
     s = K.RenderSettings(integrator="mlt", seed=seed, max_depth=M, chains=n_chains,
-                         bootstrap=n_boot)  # fmt: skip
+                         bootstrap=n_boot, options={"separate_direct": False})  # fmt: skip
     part = K.run_bootstrap(cs, s, 0, n_boot)
     norm = K.finish_bootstrap(cs, s, [part])
     assert norm is not None
@@ -167,7 +170,8 @@ def chain_histogram(kind: str, weights: dict[str, float], steps: int, n_chains: 
                     ) -> tuple[np.ndarray, dict]:  # fmt: skip
     cs = tiny(kind, M)
     s = K.RenderSettings(integrator="mlt", seed=seed, max_depth=M, chains=n_chains,
-                         options={"mlt_mutations": {**OFF, **weights}, **(opts or {})})  # fmt: skip
+                         options={"mlt_mutations": {**OFF, **weights}, "separate_direct": False,
+                                  **(opts or {})})  # fmt: skip
     ctx = K.context(cs, s)
     if kind in ("point", "spot", "spot_diffuse"):
         X0, ess = bootstrap_starts(kind, M, n_chains, seed)
@@ -214,6 +218,11 @@ CASES = [
     # dof with bidir alone; egg mlt's caustic block was 11 % dark, z = -7).
     ("bidir", "spot", {"bidir": 1.0}),
     ("caustic", "spot", {"bidir": 0.3, "caustic": 1.0}),
+    # An area lamp seen directly and in a mirror (E L, E S L): the lens perturbation
+    # moves these too, its lens subpath then being the whole path (before, chains on
+    # them could only leave by a bidirectional mutation: pool's fireflies).
+    ("bidir", "lamp", {"bidir": 1.0}),
+    ("lens", "lamp", {"bidir": 0.3, "lens": 1.0}),
 ]
 SLOW_CASES = [
     ("bidir", "diffuse", {"bidir": 1.0}),
@@ -269,9 +278,14 @@ def test_balance_detects_a_wrong_ratio(monkeypatch) -> None:
     orig = mlt_perturb.lens
 
     def wrong(*a, **k):
-        p = orig(*a, **k)
-        p.ratio = p.ratio * np.where(p.my.pixel % 4 < 2, 3.0, 1.0)
-        return p
+        draft = orig(*a, **k)
+
+        def ratio_of(my):
+            ratio, ok = draft.ratio_of(my)
+            return ratio * np.where(my.pixel % 4 < 2, 3.0, 1.0), ok
+
+        draft.ratio_of = ratio_of
+        return draft
 
     monkeypatch.setattr(mlt_perturb, "lens", wrong)
     h, c = chain_histogram("glass", {"bidir": 0.3, "lens": 1.0}, 60, 4096)

@@ -60,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render every scene at this fraction of its own film size")  # fmt: skip
     p.add_argument("--references", type=Path, help="reference folder")
     p.add_argument("--calibration", type=Path, help="calibration.json with the slope margin")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a render setting for every run (chains=4096, options.separate_direct="
+                        "true, options.mlt_mutations={\"bidir\": 1}); VALUE is JSON or a "
+                        "string; for ablations and tuning")  # fmt: skip
     p.add_argument("--no-flip", action="store_true", help="skip HDR-FLIP")
     p.add_argument("--no-check", action="store_true", help="exit 0 even if a slope is SHALLOW")
     p.add_argument(
@@ -105,6 +109,29 @@ def _resolve(args: argparse.Namespace) -> dict[str, Any]:
         "refs": args.references or (QUICK_DIR if args.quick else DEFAULT_DIR),
         "ref_seconds": args.ref_seconds or (240.0 if args.quick else 3600.0),
     }  # fmt: skip
+
+
+def overrides(items: list[str]) -> dict[str, Any]:
+    """``--set`` items as RenderSettings keyword arguments (``options.K`` into options)."""
+    from mltfarm.services.render import kernel
+
+    names = {f.name for f in dataclasses.fields(kernel.RenderSettings)} - {"integrator", "seed"}
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if key.startswith("options."):
+            out.setdefault("options", {})[key.removeprefix("options.")] = value
+        elif key in names:
+            out[key] = value
+        else:
+            raise SystemExit(f"--set {key}: not a render setting (known: {sorted(names)})")
+    return out
 
 
 def _scaled(scene: str, scale: float) -> tuple[int, int]:
@@ -183,7 +210,8 @@ def run(cfg: dict[str, Any], args: argparse.Namespace) -> bool:
                 # so work is exactly proportional to the budget even on a busy machine,
                 # and every seed does the same work.
                 b0 = min(cfg["budgets"])
-                s0 = kernel.RenderSettings(integrator=integ, seed=args.seeds[0], width=w, height=h)
+                s0 = kernel.RenderSettings(integrator=integ, seed=args.seeds[0], width=w, height=h,
+                                           **overrides(args.set))  # fmt: skip
                 fitted = settings_for_budget(scene, s0, b0, pool.workers)
                 for seed in args.seeds:
                     for budget in cfg["budgets"]:

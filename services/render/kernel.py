@@ -37,7 +37,7 @@ class RenderSettings:
     integrator: str = "pt"
     spp: int = 16
     mpp: float = 16.0
-    chains: int = 2048
+    chains: int | None = None  # None: the integrator's default (default_chains)
     bootstrap: int = 100_000
     p_large: float = 0.3
     seed: int = 0
@@ -50,6 +50,8 @@ class RenderSettings:
     def __post_init__(self) -> None:
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator '{self.integrator}' (known: {INTEGRATORS})")
+        if self.chains is None:
+            object.__setattr__(self, "chains", default_chains(self.integrator))  # frozen
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -66,6 +68,12 @@ class RenderSettings:
             self.height or scene.height,
             self.max_depth or scene.max_depth,
         )
+
+
+def default_chains(integrator: str) -> int:
+    """mlt runs 8192 chains per unit (mlt_common.chains_per_unit), so its default makes
+    two units (one per core of a 2-core machine); the others run 1024 per unit."""
+    return 16384 if integrator == "mlt" else 2048
 
 
 @dataclass
@@ -354,7 +362,7 @@ def fit_to_time(scene: CompiledScene, s: RenderSettings, seconds: float, workers
 
     rate, boot_rate = mlt_common.probe_rates(ctx, s, probe_seconds)
     boot_time = s.bootstrap / max(boot_rate * workers, 1e-9)
-    left = max(seconds - boot_time, 0.25 * seconds)
+    left = max(seconds - boot_time - mlt_common.direct_seconds(ctx, s, workers), 0.25 * seconds)
     mpp = max(rate * left * workers / n_pix, 1.0 / n_pix)
     return dataclasses.replace(s, mpp=float(mpp), time_budget=seconds)
 

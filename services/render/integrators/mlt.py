@@ -7,7 +7,7 @@ mutation per chain, with probabilities from ``RenderSettings.options``:
   ``"bidir"`` (bidirectional mutation, Veach 11.3, the ergodic one),
   ``"lens"`` (lens perturbation), ``"caustic"`` (caustic perturbation),
   ``"multichain"`` (multi-chain perturbation: the lens edge, then each later
-  specular chain), ``"lens_subpath"`` (lens subpath mutation). Defaults: bidir 1,
+  specular chain), ``"lens_subpath"`` (lens subpath mutation). Defaults: bidir 0.3,
   lens 1, caustic 1, multichain 1, lens_subpath 0.5. A weight of 0 switches a
   mutation off; missing keys take the default. bidir must stay > 0 (ergodicity).
 * ``options["mlt_lens_r1"]``, ``["mlt_lens_r2"]``: lens perturbation radii in pixels
@@ -34,7 +34,8 @@ rejected and counted in counts["nonfinite"].
   whose structural preconditions the path meets (:func:`applicable`); False picks
   by the weights alone, and an inapplicable pick is a rejection.
 * ``options["separate_direct"]``: paths of 1-2 edges come from a path tracer
-  (Veach's and Mitsuba's ``separateDirect``; :mod:`mlt_common`).
+  (Veach's and Mitsuba's ``separateDirect``); unset, on when every light is a point
+  or spot light (:func:`mlt_common.separate_direct`).
 
 A chain never deletes a point/spot light vertex (see mlt_mutations), so chains do not move
 between delta lights; with chains started in proportion to f this costs variance,
@@ -56,7 +57,10 @@ from .pss import DOMAIN_CHAIN, DOMAIN_LENS_STRATA, stream_keys, uniforms
 from .subpath import camera_dims, camera_subpaths, light_dims, light_subpaths
 
 MUTATIONS = ("bidir", "lens", "caustic", "multichain", "lens_subpath")
-DEFAULT_WEIGHTS = {"bidir": 1.0, "lens": 1.0, "caustic": 1.0, "multichain": 1.0,
+# bidir 0.3, not 1: its proposals mostly fail on caustics seen through specular
+# surfaces (pool: 95 % fail), and the perturbations mix those paths better (60 s,
+# relMSE with 1 / 0.3: pool 0.079 / 0.066, egg 0.0114 / 0.0095, door 0.0200 / 0.0202)
+DEFAULT_WEIGHTS = {"bidir": 0.3, "lens": 1.0, "caustic": 1.0, "multichain": 1.0,
                    "lens_subpath": 0.5}  # fmt: skip
 
 
@@ -82,11 +86,12 @@ def applicable(ctx: SceneContext, P: Paths, m: Measure) -> np.ndarray:
     rows = np.arange(n)
     live = (P.L >= 3) & (m.lum > 0)
     m_ = mm.lens_vertex(m, P)
-    lens_ok = live & mm.lens_applicable(ctx, P, m_)
+    sub_ok = live & mm.lens_applicable(ctx, P, m_)
+    lens_ok = (m.lum > 0) & mm.lens_perturbable(ctx, P, m_)
     z = np.clip(P.L - 2, 0, K - 1)
     caustic_ok = live & ~m.spec[rows, z]  # c >= 0 always: vertex 0 is non-specular
     multi_ok = live & (m_ >= 1)
-    return np.column_stack([np.ones(n, bool), lens_ok, caustic_ok, multi_ok, lens_ok])
+    return np.column_stack([np.ones(n, bool), lens_ok, caustic_ok, multi_ok, sub_ok])
 
 
 def selection_probs(probs: np.ndarray, app: np.ndarray) -> np.ndarray:
@@ -150,10 +155,11 @@ def _rows_measure(m: Measure, idx: np.ndarray) -> Measure:
 
 def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
              ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
-    from .mlt_common import CHAINS_PER_UNIT, mutations_per_chain
+    from .mlt_common import chains_per_unit, mutations_per_chain
 
     w, h, M = s.resolved(ctx.scene)
-    chains = np.arange(unit * CHAINS_PER_UNIT, min((unit + 1) * CHAINS_PER_UNIT, s.chains))
+    cpu = chains_per_unit(s)
+    chains = np.arange(unit * cpu, min((unit + 1) * cpu, s.chains))
     film = Film(w, h)
     stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains],
                        mutations_per_chain(s, w * h), film, M)  # fmt: skip
@@ -196,7 +202,7 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     n = chains.size
     from .mlt_common import min_edges
 
-    min_vertices = min_edges(s)  # a path of L vertices has L - 1 edges
+    min_vertices = min_edges(s, ctx.scene)  # a path of L vertices has L - 1 edges
     for step in range(n_mutations):
         u = uniforms(keys, step, D)
         if app_x is not None:
@@ -207,11 +213,9 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             kind = np.minimum(np.searchsorted(cdf, u[:, 0] * cdf[-1], side="right"),
                               len(cdf) - 1)  # fmt: skip
         Y = X.copy()
-        my = _rows_measure(mx, np.arange(n))
-        my.F = np.zeros_like(mx.F)
-        my.pixel = np.full(n, -1, np.int64)
-        ratio = np.zeros(n)
+        Y.L[:] = 0
         ok = np.zeros(n, bool)
+        drafts: list[tuple[str, np.ndarray, mm.Draft]] = []
         for ki, name in enumerate(MUTATIONS):
             idx = np.nonzero(kind == ki)[0]
             if idx.size == 0 or probs[ki] == 0:
@@ -233,10 +237,13 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             else:
                 continue
             Y.assign(idx, prop.Y)
-            _merge_measure(my, idx, prop.my)
-            ratio[idx], ok[idx] = prop.ratio, prop.ok
+            drafts.append((name, idx, prop))
             counts[f"{name}_proposed"] += float(idx.size)
-            counts[f"{name}_failed"] += float(np.count_nonzero(~prop.ok))
+        my = measure(ctx, Y)  # one call for every mutation's proposals
+        ratio = np.zeros(n)
+        for name, idx, prop in drafts:
+            ratio[idx], ok[idx] = prop.ratio_of(_rows_measure(my, idx))
+            counts[f"{name}_failed"] += float(np.count_nonzero(~ok[idx]))
         ok &= min_vertices < Y.L  # separate_direct: the chains carry no short paths
         if app_x is not None:  # rows are independent: Y's failed rows are harmless
             app_y = applicable(ctx, Y, my)

@@ -22,6 +22,7 @@ import numpy as np
 
 from ..film import Film
 from ..sampling import AliasTable
+from ..scene.compiled import LIGHT_POINT, LIGHT_SPOT
 from . import mmlt, pssmlt
 from .bdpt import splat
 from .common import SceneContext
@@ -36,6 +37,7 @@ DIRECT_RNG_KIND = 7  # kernel.unit_rng kind of the separate direct-lighting unit
 DIRECT_SPP = 16  # Mitsuba 0.6 MLT's directSamples
 DIRECT_UNIT_SAMPLES = 1 << 18
 CHAINS_PER_UNIT = 1024
+MLT_CHAINS_PER_UNIT = 8192  # see chains_per_unit
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 Contribution = Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray, int]]
 
@@ -64,33 +66,58 @@ def plan(scene: Any, s: Any) -> Any:
     n_boot = max(int(s.bootstrap), 1)
     per = BOOTSTRAP_BLOCK * max(1, math.ceil(n_boot / BOOTSTRAP_BLOCK / 8))
     ranges = [(a, min(a + per, n_boot)) for a in range(0, n_boot, per)]
-    n_units = math.ceil(s.chains / CHAINS_PER_UNIT)
+    cpu = chains_per_unit(s)
+    n_units = math.ceil(s.chains / cpu)
     per_chain = mutations_per_chain(s, w * h)
-    per_unit = [min(CHAINS_PER_UNIT, s.chains - u * CHAINS_PER_UNIT) for u in range(n_units)]
+    per_unit = [min(cpu, s.chains - u * cpu) for u in range(n_units)]
     cost = [float(c * per_chain) for c in per_unit]
-    if separate_direct(s):  # direct-lighting units follow the chain units
+    if separate_direct(s, scene):  # direct-lighting units follow the chain units
         total = direct_spp(s) * w * h
         cost += [float(min(DIRECT_UNIT_SAMPLES, total - a))
                  for a in range(0, total, DIRECT_UNIT_SAMPLES)]  # fmt: skip
     return Plan(ranges, len(cost), cost)
 
 
-def separate_direct(s: Any) -> bool:
+def separate_direct(s: Any, scene: Any) -> bool:
     """options["separate_direct"] (mmlt, mlt): paths of one and two edges (emitters
     seen directly, direct lighting) come from a path tracer with next-event
     estimation (direct_spp samples per pixel, default 16) instead of the chains,
     which then only carry paths of three or more edges (Veach 11.3.3, Mitsuba's
-    separateDirect)."""
-    return s.integrator in _MULTIPLEXED and bool((s.options or {}).get("separate_direct"))
+    separateDirect).
+
+    Unset ("auto"), mlt turns it on when every light is a point or spot light: next-event
+    estimation then has no light-sampling noise at all and no emitter can be seen, so
+    16 samples per pixel leave the direct part almost noise-free (egg, 60 s: relMSE
+    0.0048 with it, 0.0114 without). With area lights the chains do better on their
+    own (pool 0.079 against 0.113: its lamp, reflected in the water, is a small, bright
+    E S L highlight that 16 path-traced samples resolve poorly; door 0.020 against 0.027)."""
+    if s.integrator not in _MULTIPLEXED:
+        return False
+    value = (s.options or {}).get("separate_direct", "auto")
+    if value == "auto":
+        return s.integrator == "mlt" and only_delta_lights(scene)
+    return bool(value)
+
+
+def only_delta_lights(scene: Any) -> bool:
+    kind = np.asarray(scene.lights.kind)
+    return bool(kind.size) and bool(np.all((kind == LIGHT_POINT) | (kind == LIGHT_SPOT)))
 
 
 def direct_spp(s: Any) -> int:
     return max(1, int((s.options or {}).get("direct_spp", DIRECT_SPP)))
 
 
-def min_edges(s: Any) -> int:
+def min_edges(s: Any, scene: Any) -> int:
     """The shortest path (in edges) the chains carry."""
-    return 3 if separate_direct(s) else 1
+    return 3 if separate_direct(s, scene) else 1
+
+
+def chains_per_unit(s: Any) -> int:
+    """Chains advanced in lockstep by one render unit. An mlt step traces ~2.4 rays per
+    chain, so at 1024 lanes it is numpy's per-call overhead (Embree ~2 % of the time):
+    pool, one core, 1024 / 4096 / 8192 lanes ran 27k / 48k / 49k mutations/s."""
+    return MLT_CHAINS_PER_UNIT if s.integrator == "mlt" else CHAINS_PER_UNIT
 
 
 def mutations_per_chain(s: Any, n_pixels: int) -> int:
@@ -204,10 +231,10 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
     w = np.concatenate([np.asarray(p.weights, dtype=np.float64) for p in parts])
     est = np.concatenate([np.asarray(p.estimates, dtype=np.float64) for p in parts])
     _, _, M = s.resolved(scene)
-    if min_edges(s) > 1:  # separate_direct: the chains start on long paths only
-        w = np.where(_bucket(s, np.arange(w.size), M) < min_edges(s), 0.0, w)
+    if min_edges(s, scene) > 1:  # separate_direct: the chains start on long paths only
+        w = np.where(_bucket(s, np.arange(w.size), M) < min_edges(s, scene), 0.0, w)
     if not np.any(w > 0):
-        if separate_direct(s):
+        if separate_direct(s, scene):
             raise NoLightError(
                 f"the bootstrap found no light-carrying path of 3 or more edges in {w.size} "
                 "samples, so there is nothing for the chains with separate_direct: render "
@@ -225,8 +252,8 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
     direct = float(sum(p.direct for p in parts))
     b_d = per_length_b(b_sum, b_n, direct)
     b = normalization_b(direct, b_sum, b_n)
-    if min_edges(s) > 1:  # b is then the chains' share only
-        b_d[: min_edges(s)] = 0.0
+    if min_edges(s, scene) > 1:  # b is then the chains' share only
+        b_d[: min_edges(s, scene)] = 0.0
         b = float(b_d.sum())
     start, gain = chain_starts(s, w, b_d, b, M, scene)
     depth0 = _depth_of(s, start, M)
@@ -363,15 +390,16 @@ def normalization_b(direct: float, b_sum: np.ndarray, b_n: np.ndarray) -> float:
 
 def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
              ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
-    """Run chains [unit * CHAINS_PER_UNIT, ...) for all their mutations; units past
+    """Run chains [unit * chains_per_unit(s), ...) for all their mutations; units past
     the chains' are separate direct-lighting units."""
-    n_chain_units = math.ceil(s.chains / CHAINS_PER_UNIT)
+    n_chain_units = math.ceil(s.chains / chains_per_unit(s))
     if unit >= n_chain_units:
         return _two_part(run_direct_unit(ctx, s, unit - n_chain_units), 1)
     if s.integrator == "mlt":
         from . import mlt
 
-        return _two_part(mlt.run_unit(ctx, s, unit, norm), 0 if separate_direct(s) else None)
+        part = 0 if separate_direct(s, ctx.scene) else None
+        return _two_part(mlt.run_unit(ctx, s, unit, norm), part)
     contrib, dims = _integrator(s.integrator)
     w, h, M = s.resolved(ctx.scene)
     chains = np.arange(unit * CHAINS_PER_UNIT, min((unit + 1) * CHAINS_PER_UNIT, s.chains))
@@ -383,7 +411,7 @@ def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
                        b=chain_b(norm, depth, s.integrator),
                        gain=gain[chains] if gain.size else 1.0)  # fmt: skip
     stats["nonfinite"] += film.nonfinite
-    return _two_part((film.data, stats), 0 if separate_direct(s) else None)
+    return _two_part((film.data, stats), 0 if separate_direct(s, ctx.scene) else None)
 
 
 def _two_part(result: tuple[np.ndarray, dict[str, float]], part: int | None
@@ -414,6 +442,24 @@ def run_direct_unit(ctx: SceneContext, s: Any, k: int) -> tuple[np.ndarray, dict
     counts = {"direct_samples": float(st.samples), "vertices": float(st.vertices),
               "nonfinite": float(film.nonfinite)}  # fmt: skip
     return film.data, counts
+
+
+def direct_seconds(ctx: SceneContext, s: Any, workers: int) -> float:
+    """Wall seconds the separate direct-lighting units should take on ``workers``
+    processes (0 without separate_direct), from a timed batch of their samples."""
+    import time
+
+    from ..kernel import unit_rng
+    from . import path as pt
+
+    if not separate_direct(s, ctx.scene):
+        return 0.0
+    w, h, _ = s.resolved(ctx.scene)
+    n = min(w * h, 1 << 14)
+    t0 = time.perf_counter()
+    pt.render_samples(ctx, Film(w, h), 0, n, unit_rng(s.seed, 99, 1), 2)
+    rate = n / max(time.perf_counter() - t0, 1e-9)
+    return direct_spp(s) * w * h / (rate * max(workers, 1))
 
 
 def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
@@ -475,7 +521,7 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
 
     contrib, dims = _integrator(s.integrator)
     _, _, M = s.resolved(ctx.scene)
-    n = min(CHAINS_PER_UNIT, s.chains)
+    n = min(chains_per_unit(s), s.chains)
     t0 = time.perf_counter()
     part = run_bootstrap(ctx, s, 0, min(BOOTSTRAP_BLOCK, s.bootstrap))
     boot_rate = part.weights.size / max(time.perf_counter() - t0, 1e-9)

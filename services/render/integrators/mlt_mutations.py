@@ -1,9 +1,12 @@
 """Veach's bidirectional mutation and lens subpath mutation, vectorized over chains.
 
 Every mutation takes the current paths X (n lanes), their :class:`Measure` and a
-block of uniforms U (n, dims) and returns a :class:`Proposal`: the proposed paths Y,
-their measure, ``ratio`` = T(y->x) / T(x->y) (in the reduced units of
-:mod:`mlt_path`) and ``ok`` (False: the proposal failed and is rejected).
+block of uniforms U (n, dims) and returns a :class:`Draft`: the proposed paths Y
+(L = 0 where the proposal failed), ``ok``, and ``ratio_of(my)``, which gives
+T(y->x) / T(x->y) (in the reduced units of :mod:`mlt_path`) and the final ok from
+Y's measure. The chain loop measures the drafts of every mutation of a step in one
+call (measure is most of a step's cost, and it is per-call overhead at a few hundred
+lanes); :func:`finish` measures one draft alone.
 
 **Bidirectional mutation** (Veach 11.3). Keep a light prefix of A vertices and an
 eye suffix of B >= 1 vertices (the camera is always kept), deleting D = L - A - B
@@ -26,6 +29,7 @@ non-specular (else the proposal fails, identically in both directions).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +50,26 @@ class Proposal:
     my: Measure
     ratio: np.ndarray  # (n,) T(y->x) / T(x->y)
     ok: np.ndarray  # (n,) bool
+
+
+RatioOf = Callable[[Measure], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass
+class Draft:
+    """A proposal before Y is measured: Y (n lanes, L = 0 where it failed), ok (n,)
+    and ``ratio_of(my) -> (ratio, ok)`` from Y's measure ``my`` (n lanes)."""
+
+    Y: Paths
+    ok: np.ndarray
+    ratio_of: RatioOf
+
+
+def finish(ctx: SceneContext, draft: Draft) -> Proposal:
+    """Measure one draft alone (the chain loop batches this over a step's drafts)."""
+    my = measure(ctx, draft.Y)
+    ratio, ok = draft.ratio_of(my)
+    return Proposal(draft.Y, my, ratio, ok)
 
 
 def bidir_dims(M: int) -> int:
@@ -240,7 +264,7 @@ def strategy_sum(ctx: SceneContext, P: Paths, m: Measure, A: np.ndarray, C: np.n
     return total / np.maximum(C + 1, 1)
 
 
-def bidirectional(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: int) -> Proposal:
+def bidirectional(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: int) -> Draft:
     n, K = X.mid.shape
     rows = np.arange(n)
     L = X.L
@@ -346,20 +370,22 @@ def bidirectional(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: in
         g[g] = visible(ctx, Y, r[g], a_i[g], b_i[g])
         ok[r[~g]] = False
     ok &= ~((A == 0) & (s == 0)) | (Y.light[:, 0] >= 0)
-    Y.L[:] = np.where(ok, Lp, 0)
-    my = measure(ctx, Y)
-    ok &= my.lum > 0
     # -- transition densities -------------------------------------------------------------
-    fwd = p_delete(L, D, amin) * p_add(N, D, A, B, M) * strategy_sum(ctx, Y, my, A, N)
     amin_y = np.where(is_delta_light(ctx, Y.light[:, 0]), 1, 0)
     # A fresh light vertex on a point/spot light could never be deleted again, so
     # the reverse move does not exist (T(y->x) = 0): without this, chains drained
     # from area lights into delta lights (box_diffuse: blue +11 %, red -3 %).
     ok &= A - amin_y >= 0
+    Y.L[:] = np.where(ok, Lp, 0)
     rev = p_delete(Lp, N, amin_y) * p_add(D, N, A, B, M) * strategy_sum(ctx, X, mx, A, D)
-    ok &= (fwd > 0) & np.isfinite(fwd) & np.isfinite(rev)
-    ratio = np.where(ok, rev / np.where(ok, fwd, 1.0), 0.0)
-    return Proposal(Y, my, ratio, ok)
+    p_fwd = p_delete(L, D, amin) * p_add(N, D, A, B, M)
+
+    def ratio_of(my: Measure) -> tuple[np.ndarray, np.ndarray]:
+        fwd = p_fwd * strategy_sum(ctx, Y, my, A, N)
+        good = ok & (my.lum > 0) & (fwd > 0) & np.isfinite(fwd) & np.isfinite(rev)
+        return np.where(good, rev / np.where(good, fwd, 1.0), 0.0), good
+
+    return Draft(Y, ok, ratio_of)
 
 
 # ---- the lens subpath mutation ----------------------------------------------------------
@@ -403,11 +429,23 @@ def lens_applicable(ctx: SceneContext, P: Paths, m_: np.ndarray) -> np.ndarray:
     return (P.L >= 3) & (m_ >= 1) & nonspec(ctx, P, rows, np.maximum(m_ - 1, 0))
 
 
+def lens_perturbable(ctx: SceneContext, P: Paths, m_: np.ndarray) -> np.ndarray:
+    """(n,) the lens perturbation applies: the lens subpath joins x_{m-1}
+    (:func:`lens_applicable`), or it *is* the whole path, E S* L on an area light
+    (m = 0: an emitter seen directly or through specular surfaces). The perturbed
+    ray must then land on an emitter again. Without this a chain on such a path
+    (pool: the lamp reflected in the water) could only leave it by a bidirectional
+    mutation, which rarely succeeds there, and it put its whole run into one pixel
+    (pool 128x80: pixels of 60 where the reference has 1.5)."""
+    own = (P.L >= 2) & (m_ == 0) & (P.light[:, 0] >= 0) & ~is_delta_light(ctx, P.light[:, 0])
+    return lens_applicable(ctx, P, m_) | own
+
+
 def lens_subpath_dims(M: int) -> int:
     return 2 + 3 * (M + 1)
 
 
-def lens_subpath(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: int) -> Proposal:
+def lens_subpath(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: int) -> Draft:
     """Regenerate the lens subpath E S* D: a fresh image point (U[:, 0:2], uniform on
     the unit square), traced through specular bounces to the first non-specular
     vertex z, joined to x_{m-1}."""
@@ -442,11 +480,12 @@ def lens_subpath(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: int
         r = rows[ok]
         ok[r] = visible(ctx, Y, r, m_[r] - 1, m_[r])
     Y.L[:] = np.where(ok, Lp, 0)
-    my = measure(ctx, Y)
-    ok &= my.lum > 0
     mi = np.clip(m_, 0, K - 1)
-    fwd = my.p_eye[rows, mi]
     rev = mx.p_eye[rows, mi]
-    ok &= (fwd > 0) & np.isfinite(fwd) & np.isfinite(rev)
-    ratio = np.where(ok, rev / np.where(ok, fwd, 1.0), 0.0)
-    return Proposal(Y, my, ratio, ok)
+
+    def ratio_of(my: Measure) -> tuple[np.ndarray, np.ndarray]:
+        fwd = my.p_eye[rows, mi]
+        good = ok & (my.lum > 0) & (fwd > 0) & np.isfinite(fwd) & np.isfinite(rev)
+        return np.where(good, rev / np.where(good, fwd, 1.0), 0.0), good
+
+    return Draft(Y, ok, ratio_of)

@@ -12,7 +12,8 @@ map the perturbed quantity to the area measure of the moved non-specular vertex 
 in the reduced units of :mod:`mlt_path`:
 
 * lens (image point -> z): pdf_dir(w_cam) (the raster -> solid angle factor), times
-  J(cam -> z) = |cos_z| / d^2 when z is seen directly, 1 through a specular chain;
+  J(cam -> z) = |cos_z| / d^2 when z is seen directly, 1 through a specular chain
+  (z may be the emitter itself: E S* L on an area light, which has no x_{m-1} to join);
 * caustic (direction at x_c -> z): J(c -> z) when direct, else E cos_z / cos_c
   (1 when x_c is a point/spot light).
 """
@@ -24,8 +25,8 @@ import numpy as np
 from ..accel import offset_ray_origin
 from ..frame import coordinate_system
 from .common import SceneContext
-from .mlt_mutations import Proposal, camera_ray, lens_applicable, lens_vertex, visible, walk
-from .mlt_path import Measure, Paths, dot, is_delta_light, measure, unit
+from .mlt_mutations import Draft, camera_ray, lens_perturbable, lens_vertex, visible, walk
+from .mlt_path import Measure, Paths, dot, is_delta_light, unit
 
 
 def lens_radii(ctx: SceneContext, r1: float | None, r2: float | None) -> tuple[float, float]:
@@ -70,13 +71,15 @@ def _retrace(ctx: SceneContext, X: Paths, mx: Measure, rows: np.ndarray, o: np.n
 
 
 def lens(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, r1: float, r2: float
-         ) -> Proposal:  # fmt: skip
+         ) -> Draft:  # fmt: skip
     """Perturb the image point by R = r2 exp(-ln(r2/r1) u) in a uniform direction and
     retrace the lens subpath E S* D with the same modes; z joins x_{m-1}."""
     m_ = lens_vertex(mx, X)
-    ok = lens_applicable(ctx, X, m_) & (mx.lum > 0)
+    ok = lens_perturbable(ctx, X, m_) & (mx.lum > 0)
     Y, ok = _move_image_point(ctx, X, mx, m_, U[:, :2], r1, r2, ok)
-    return _join(ctx, X, Y, mx, m_, ok, ok.copy(), m_ - 1, m_)
+    on_light = m_ == 0  # E S* L: the retraced ray must hit an emitter
+    ok &= ~on_light | (Y.light[:, 0] >= 0)
+    return _join(ctx, X, Y, mx, m_, ok, ok & ~on_light, m_ - 1, m_)
 
 
 def _move_image_point(ctx: SceneContext, X: Paths, mx: Measure, m_: np.ndarray,
@@ -95,7 +98,7 @@ def _move_image_point(ctx: SceneContext, X: Paths, mx: Measure, m_: np.ndarray,
 
 
 def _join(ctx: SceneContext, X: Paths, Y: Paths, mx: Measure, m_: np.ndarray, ok: np.ndarray,
-          join: np.ndarray, a: np.ndarray, b: np.ndarray) -> Proposal:  # fmt: skip
+          join: np.ndarray, a: np.ndarray, b: np.ndarray) -> Draft:  # fmt: skip
     """Finish a lens-side perturbation: lanes in ``join`` need vertex a visible from
     b; the T ratio is the lens edge's Jacobian (the later chains' cancel)."""
     rows = np.arange(X.L.size)
@@ -104,13 +107,12 @@ def _join(ctx: SceneContext, X: Paths, Y: Paths, mx: Measure, m_: np.ndarray, ok
         r = rows[join]
         ok[r] = visible(ctx, Y, r, a[r], b[r])
     Y.L[:] = np.where(ok, X.L, 0)
-    my = measure(ctx, Y)
-    ok &= my.lum > 0
     jx = _lens_jacobian(ctx, X, m_)
     jy = _lens_jacobian(ctx, Y, m_)
     ok &= (jy > 0) & np.isfinite(jx) & np.isfinite(jy)
+    Y.L[:] = np.where(ok, X.L, 0)
     ratio = np.where(ok, jx / np.where(ok, jy, 1.0), 0.0)
-    return Proposal(Y, my, ratio, ok)
+    return Draft(Y, ok, lambda my: (np.where(my.lum > 0, ratio, 0.0), ok & (my.lum > 0)))
 
 
 def _lens_jacobian(ctx: SceneContext, P: Paths, m_: np.ndarray) -> np.ndarray:
@@ -127,7 +129,7 @@ def _lens_jacobian(ctx: SceneContext, P: Paths, m_: np.ndarray) -> np.ndarray:
 
 
 def caustic(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, th1: float, th2: float
-            ) -> Proposal:  # fmt: skip
+            ) -> Draft:  # fmt: skip
     """Perturb the direction leaving x_c (the light-side end of the caustic chain
     (D|L) S* D E) by an angle th2 exp(-ln(th2/th1) u), retrace the same specular
     sequence to the vertex z seen by the camera, and join z to the camera."""
@@ -158,13 +160,14 @@ def caustic(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, th1: float,
         r = rows[ok]
         ok[r] = visible(ctx, Y, r, z[r], L[r] - 1)
     Y.L[:] = np.where(ok, L, 0)
-    my = measure(ctx, Y)
-    ok &= my.lum > 0
     gx = _caustic_jacobian(ctx, X, mx, c, z)
-    gy = _caustic_jacobian(ctx, Y, my, c, z)
-    ok &= (gy > 0) & np.isfinite(gx) & np.isfinite(gy)
-    ratio = np.where(ok, gx / np.where(ok, gy, 1.0), 0.0)
-    return Proposal(Y, my, ratio, ok)
+
+    def ratio_of(my: Measure) -> tuple[np.ndarray, np.ndarray]:
+        gy = _caustic_jacobian(ctx, Y, my, c, z)
+        good = ok & (my.lum > 0) & (gy > 0) & np.isfinite(gx) & np.isfinite(gy)
+        return np.where(good, gx / np.where(good, gy, 1.0), 0.0), good
+
+    return Draft(Y, ok, ratio_of)
 
 
 def _caustic_jacobian(ctx: SceneContext, P: Paths, m: Measure, c: np.ndarray, z: np.ndarray
@@ -187,7 +190,7 @@ def _caustic_jacobian(ctx: SceneContext, P: Paths, m: Measure, c: np.ndarray, z:
 
 
 def multichain(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, r1: float, r2: float,
-               th1: float, th2: float) -> Proposal:  # fmt: skip
+               th1: float, th2: float) -> Draft:  # fmt: skip
     """Veach's multi-chain perturbation (Figure 11.6, the pool): perturb the lens edge
     and retrace E S* to the first non-specular vertex z_1; then, while the next
     vertex lightward is specular, perturb the old direction toward it by an angle
