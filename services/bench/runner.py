@@ -120,10 +120,14 @@ def render(pool: Pool, scene: Any, s: kernel.RenderSettings) -> Render:
 
 
 def bootstrap_rate(scene: Any, s: kernel.RenderSettings) -> float:
-    """Bootstrap samples/s on one core (one block, after a warm-up)."""
-    kernel.run_bootstrap(scene, s, 0, 256)
+    """Bootstrap samples/s on one core (one block, after a warm-up).
+
+    The block is the second one: the first also estimates the directly seen emitters
+    from ~1M camera rays (once per job), which made this rate 5x low on pool, and the
+    bootstrap 4 % of the budget instead of BOOTSTRAP_SHARE."""
+    kernel.run_bootstrap(scene, s, BLOCK, BLOCK + 256)
     t0 = time.perf_counter()
-    kernel.run_bootstrap(scene, s, 0, BLOCK)
+    kernel.run_bootstrap(scene, s, BLOCK, 2 * BLOCK)
     return BLOCK / max(time.perf_counter() - t0, 1e-9)
 
 

@@ -522,13 +522,20 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
     contrib, dims = _integrator(s.integrator)
     _, _, M = s.resolved(ctx.scene)
     n = min(chains_per_unit(s), s.chains)
+    # The second block when there is one: the first also estimates the directly seen
+    # emitters (~1M camera rays, once per job), which made the rate 5x low on pool.
+    b0 = BOOTSTRAP_BLOCK if s.bootstrap > BOOTSTRAP_BLOCK else 0
     t0 = time.perf_counter()
-    part = run_bootstrap(ctx, s, 0, min(BOOTSTRAP_BLOCK, s.bootstrap))
+    part = run_bootstrap(ctx, s, b0, min(b0 + BOOTSTRAP_BLOCK, s.bootstrap))
     boot_rate = part.weights.size / max(time.perf_counter() - t0, 1e-9)
-    if not np.any(part.weights > 0):
+    w = np.asarray(part.weights)
+    if min_edges(s, ctx.scene) > 1:  # as finish_bootstrap: the chains' (longer) paths only
+        index = np.arange(b0, b0 + w.size)
+        w = np.where(_bucket(s, index, M) < min_edges(s, ctx.scene), 0.0, w)
+    if not np.any(w > 0):
         return 1e5, boot_rate  # the real bootstrap will report the missing light
-    table = AliasTable(part.weights)
-    start = table.sample(uniforms(stream_keys(s.seed, 98, np.arange(1)), 0, n)[0])
+    table = AliasTable(w)
+    start = b0 + table.sample(uniforms(stream_keys(s.seed, 98, np.arange(1)), 0, n)[0])
     depth = _depth_of(s, start, M)
     film = Film(*s.resolved(ctx.scene)[:2])
     # Time a few mutations after the (one-off) evaluation of the start states.
