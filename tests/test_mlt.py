@@ -22,6 +22,7 @@ Run with ``-s`` to see the numbers.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import multiprocessing as mp
 
 import mlt_helpers as mh
@@ -369,3 +370,21 @@ def test_separate_direct_is_on_by_default_for_mlt_with_only_delta_lights():
     on = kernel.RenderSettings(integrator="mlt", options={"separate_direct": True})
     assert not separate_direct(off, egg) and separate_direct(on, pool)
     assert kernel.plan(egg, kernel.RenderSettings(integrator="mlt", mpp=1)).n_units > 2
+
+
+def test_time_fit_gives_separate_direct_a_share_of_the_budget():
+    """With separate_direct and no direct_spp, the direct units get DIRECT_SHARE of a
+    time budget (at least 16 spp), so their noise falls with the budget too."""
+    from mltfarm.services.render.integrators import mlt_common
+
+    egg = mh.scene("egg")  # a spot light: separate_direct is on by default
+    s = kernel.RenderSettings(integrator="mlt", width=16, height=16, bootstrap=8192)
+    short = kernel.fit_to_time(egg, s, seconds=2.0, probe_seconds=0.2)
+    long = kernel.fit_to_time(egg, s, seconds=40.0, probe_seconds=0.2)
+    assert mlt_common.DIRECT_SPP <= short.options["direct_spp"] < long.options["direct_spp"]
+    explicit = dataclasses.replace(s, options={"direct_spp": 3})
+    assert kernel.fit_to_time(egg, explicit, seconds=40.0, probe_seconds=0.2).options == {
+        "direct_spp": 3
+    }
+    pool = kernel.fit_to_time(mh.scene("pool"), dataclasses.replace(s, max_depth=4), 2.0, 1, 0.2)
+    assert "direct_spp" not in pool.options  # area light: no separate direct lighting

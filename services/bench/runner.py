@@ -149,7 +149,11 @@ def scale_work(s: kernel.RenderSettings, factor: float) -> kernel.RenderSettings
         return dataclasses.replace(s, spp=max(1, round(s.spp * factor)))
     boot = max(MIN_BOOTSTRAP, int(math.ceil(s.bootstrap * factor / BLOCK)) * BLOCK)
     budget = s.time_budget * factor if s.time_budget else None
-    return dataclasses.replace(s, mpp=s.mpp * factor, bootstrap=boot, time_budget=budget)
+    opts = dict(s.options or {})
+    if "direct_spp" in opts:  # separate_direct's path-traced part scales too
+        opts["direct_spp"] = max(1, round(opts["direct_spp"] * factor))
+    return dataclasses.replace(s, mpp=s.mpp * factor, bootstrap=boot, time_budget=budget,
+                               options=opts)  # fmt: skip
 
 
 def render_for_budget(pool: Pool, scene: Any, s: kernel.RenderSettings, seconds: float,

@@ -362,7 +362,8 @@ def fit_to_time(scene: CompiledScene, s: RenderSettings, seconds: float, workers
 
     rate, boot_rate = mlt_common.probe_rates(ctx, s, probe_seconds)
     boot_time = s.bootstrap / max(boot_rate * workers, 1e-9)
-    left = max(seconds - boot_time - mlt_common.direct_seconds(ctx, s, workers), 0.25 * seconds)
+    s, direct_time = mlt_common.fit_direct(ctx, s, seconds, workers)
+    left = max(seconds - boot_time - direct_time, 0.25 * seconds)
     mpp = max(rate * left * workers / n_pix, 1.0 / n_pix)
     return dataclasses.replace(s, mpp=float(mpp), time_budget=seconds)
 

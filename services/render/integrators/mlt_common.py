@@ -87,10 +87,11 @@ def separate_direct(s: Any, scene: Any) -> bool:
 
     Unset ("auto"), mlt turns it on when every light is a point or spot light: next-event
     estimation then has no light-sampling noise at all and no emitter can be seen, so
-    16 samples per pixel leave the direct part almost noise-free (egg, 60 s: relMSE
-    0.0048 with it, 0.0114 without). With area lights the chains do better on their
-    own (pool 0.079 against 0.113: its lamp, reflected in the water, is a small, bright
-    E S L highlight that 16 path-traced samples resolve poorly; door 0.020 against 0.027)."""
+    the path tracer leaves the direct part almost noise-free (egg, 30 s: relMSE 0.0077
+    with it, 0.019 without; docs/benchmarks/mlt). With area lights it does not pay:
+    pool 0.058 against 0.061 (a wash), and with 16 spp pool 0.113 against 0.079 and door
+    0.027 against 0.020 (the lamp reflected in pool's water is a small, bright E S L
+    highlight that a path tracer resolves poorly)."""
     if s.integrator not in _MULTIPLEXED:
         return False
     value = (s.options or {}).get("separate_direct", "auto")
@@ -444,22 +445,34 @@ def run_direct_unit(ctx: SceneContext, s: Any, k: int) -> tuple[np.ndarray, dict
     return film.data, counts
 
 
-def direct_seconds(ctx: SceneContext, s: Any, workers: int) -> float:
-    """Wall seconds the separate direct-lighting units should take on ``workers``
-    processes (0 without separate_direct), from a timed batch of their samples."""
+DIRECT_SHARE = 0.05  # of a time budget, for the separate direct-lighting units
+
+
+def fit_direct(ctx: SceneContext, s: Any, seconds: float, workers: int) -> tuple[Any, float]:
+    """(settings, wall seconds of the direct-lighting units) for a time budget.
+
+    Without an explicit direct_spp, the direct units get DIRECT_SHARE of the budget (at
+    least DIRECT_SPP samples per pixel): a fixed 16 spp made their noise a floor that
+    longer budgets could not lower (egg, mlt: relMSE 0.0047 at 60 s, only 0.0026 at
+    240 s, where pssmlt went from 0.0155 to 0.0042)."""
+    import dataclasses
     import time
 
     from ..kernel import unit_rng
     from . import path as pt
 
     if not separate_direct(s, ctx.scene):
-        return 0.0
+        return s, 0.0
     w, h, _ = s.resolved(ctx.scene)
     n = min(w * h, 1 << 14)
     t0 = time.perf_counter()
     pt.render_samples(ctx, Film(w, h), 0, n, unit_rng(s.seed, 99, 1), 2)
-    rate = n / max(time.perf_counter() - t0, 1e-9)
-    return direct_spp(s) * w * h / (rate * max(workers, 1))
+    rate = n / max(time.perf_counter() - t0, 1e-9) * max(workers, 1)  # samples/s, all workers
+    opts = dict(s.options or {})
+    if "direct_spp" not in opts:
+        opts["direct_spp"] = max(DIRECT_SPP, int(DIRECT_SHARE * seconds * rate / (w * h)))
+        s = dataclasses.replace(s, options=opts)
+    return s, direct_spp(s) * w * h / rate
 
 
 def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
