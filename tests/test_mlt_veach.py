@@ -279,9 +279,10 @@ def test_balance_detects_a_wrong_ratio(monkeypatch) -> None:
 
     def wrong(*a, **k):
         draft = orig(*a, **k)
+        right = draft.ratio_of
 
         def ratio_of(my):
-            ratio, ok = draft.ratio_of(my)
+            ratio, ok = right(my)
             return ratio * np.where(my.pixel % 4 < 2, 3.0, 1.0), ok
 
         draft.ratio_of = ratio_of
@@ -347,16 +348,25 @@ def test_no_nonfinite_on_caustic_scenes(scene: str) -> None:
 
 @pytest.mark.slow
 def test_cornell_converges_to_pt() -> None:
+    """6 seeds x 64 mutations per chain: the image mean within 1 % of PT's and every 8x8
+    block within 4 sigma (Student t, sigma from the runs). One run against a fixed 10 %
+    was luck: seed 0 has a dark floor block 19 % low, seeds 1 and 2 are within 10 %."""
+    import mlt_helpers as mh
+
     cs = builtin_scene("cornell")
     kw = {"width": 32, "height": 32}
     ref, _, _ = _render(cs, "pt", spp=4096, **kw)
-    img, counts, _ = _render(cs, "mlt", mpp=256, chains=4096, bootstrap=1 << 17, **kw)
-    lr, li = ref.reshape(-1, 3) @ LUM, img.reshape(-1, 3) @ LUM
-    assert abs(li.mean() / lr.mean() - 1) < 0.01
+    lr = ref.reshape(-1, 3) @ LUM
     br = lr.reshape(4, 8, 4, 8).mean(axis=(1, 3))
-    bi = li.reshape(4, 8, 4, 8).mean(axis=(1, 3))
-    # 64 mutations per chain: measured max block deviation 6.5% (no sigma estimate yet)
-    assert np.all(np.abs(bi / br - 1) < 0.1), np.round(bi / br, 3)
+    runs = []
+    for seed in range(6):
+        img, _, _ = _render(cs, "mlt", mpp=256, chains=4096, bootstrap=1 << 17, seed=seed, **kw)
+        runs.append((img.reshape(-1, 3) @ LUM).reshape(4, 8, 4, 8).mean(axis=(1, 3)))
+    bi = np.stack(runs)
+    assert abs(bi.mean() / br.mean() - 1) < 0.01
+    z = (bi.mean(axis=0) - br) / (bi.std(axis=0, ddof=1) / np.sqrt(len(runs)))
+    lim = mh.t_limit(mh.P_4SIGMA, np.full(z.shape, len(runs) - 1.0))
+    assert np.all(np.abs(z) < lim), np.round(z, 2)
 
 
 def test_units_are_pure_and_mutations_switch_off() -> None:
