@@ -6,7 +6,7 @@ block of uniforms U (n, dims) and returns a :class:`Draft`: the proposed paths Y
 T(y->x) / T(x->y) (in the reduced units of :mod:`mlt_path`) and the final ok from
 Y's measure. The chain loop measures the drafts of every mutation of a step in one
 call (measure is most of a step's cost, and it is per-call overhead at a few hundred
-lanes); :func:`finish` measures one draft alone.
+lanes).
 
 **Bidirectional mutation** (Veach 11.3). Keep a light prefix of A vertices and an
 eye suffix of B >= 1 vertices (the camera is always kept), deleting D = L - A - B
@@ -40,17 +40,8 @@ from ..frame import coordinate_system
 from ..sampling import square_to_cosine_hemisphere, square_to_uniform_cone, square_to_uniform_sphere
 from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
 from .common import RADIANCE, SceneContext, to_local, to_world
-from .mlt_path import _EPS_T, Measure, Paths, dot, is_delta_light, measure, unit
+from .mlt_path import _EPS_T, Measure, Paths, dot, is_delta_light, unit
 from .pss import uniforms
-
-
-@dataclass
-class Proposal:
-    Y: Paths
-    my: Measure
-    ratio: np.ndarray  # (n,) T(y->x) / T(x->y)
-    ok: np.ndarray  # (n,) bool
-
 
 RatioOf = Callable[[Measure], tuple[np.ndarray, np.ndarray]]
 
@@ -63,13 +54,6 @@ class Draft:
     Y: Paths
     ok: np.ndarray
     ratio_of: RatioOf
-
-
-def finish(ctx: SceneContext, draft: Draft) -> Proposal:
-    """Measure one draft alone (the chain loop batches this over a step's drafts)."""
-    my = measure(ctx, draft.Y)
-    ratio, ok = draft.ratio_of(my)
-    return Proposal(draft.Y, my, ratio, ok)
 
 
 def bidir_dims(M: int) -> int:
