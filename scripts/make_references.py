@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Render the Mitsuba 3 references of tests/test_reference_mitsuba.py.
+"""Render the Mitsuba 3 references of tests/test_reference_mitsuba.py (and others).
 
 For every scene ``tests/reference/<name>.xml`` this renders ``--passes`` independent
 passes (seeds 0..passes-1, ``--spp`` samples per pixel each) with Mitsuba 3's
@@ -30,10 +30,11 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 REF = ROOT / "tests" / "reference"
-SCENES = ("box_diffuse", "specular", "rough")
+SCENES = ("box_diffuse", "specular", "rough", "glass_mirror")
 BLOCK = 8
-# Samples per pixel per pass, sized for about 1-2 minutes per scene on 2 cores.
-DEFAULT_SPP = {"box_diffuse": 1024, "specular": 1024, "rough": 768}
+# Samples per pixel per pass: 1.5-2.5 minutes per scene on a shared 2-core machine;
+# glass_mirror (a closed box, depth 8, a small lamp's caustic) needs more, about 10.
+DEFAULT_SPP = {"box_diffuse": 1024, "specular": 1024, "rough": 768, "glass_mirror": 2048}
 DEFAULT_PASSES = 32
 
 
