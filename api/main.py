@@ -18,7 +18,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 import mltfarm
 
-from .routes import health, jobs, workers
+from .routes import components, health, jobs, workers
 
 DESCRIPTION = """Submit Metropolis light transport jobs, watch them render, download EXRs.
 
@@ -74,6 +74,7 @@ def create_app(settings: FarmSettings | None = None, backend=None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(jobs.router)
     app.include_router(workers.router)
+    app.include_router(components.router)
     app.add_middleware(BodyLimit, limit=fs.max_upload_bytes)
 
     @app.exception_handler(RequestValidationError)

@@ -43,6 +43,13 @@ class JobProgress(BaseModel):
     eta_seconds: float | None
 
 
+class MergeCounts(BaseModel):
+    units_folded: int = Field(description="units in the final image")
+    folded_twice: int = Field(description="units added more than once (always 0)")
+    lost: int = Field(description="planned units (not dropped by a time budget) missing")
+    duplicates_ignored: int = Field(description="replayed results the merger skipped")
+
+
 class JobPublic(BaseModel):
     model_config = ConfigDict(json_schema_extra={"description": "A job and its progress."})
 
@@ -63,6 +70,7 @@ class JobPublic(BaseModel):
     error: str | None
     result_exr: str | None = Field(None, description="URL path of the EXR once done")
     preview_png: str | None = Field(None, description="URL path of the latest preview")
+    merge: MergeCounts | None = Field(None, description="the merger's own counts, once done")
 
     @classmethod
     def from_job(cls, j: Job) -> JobPublic:
@@ -85,6 +93,14 @@ class JobPublic(BaseModel):
             error=j.error or None,
             result_exr=f"{base}/result.exr" if j.result_exr else None,
             preview_png=f"{base}/preview.png" if (j.preview_png or j.result_png) else None,
+            merge=MergeCounts(
+                units_folded=j.merge_units,
+                folded_twice=j.merge_twice,
+                lost=j.merge_lost,
+                duplicates_ignored=j.merge_duplicates,
+            )
+            if j.state == "done"
+            else None,
         )
 
 
@@ -105,9 +121,38 @@ class WorkerPublic(BaseModel):
     tasks_failed: int
 
 
+class ComponentPublic(BaseModel):
+    name: str = Field(description="api, scheduler, merger, worker, redis")
+    supervisor: str | None = Field(None, description="the farm up that runs it, if any")
+    instance: str | None = Field(None, description="host-pid of a self-reporting service")
+    host: str
+    state: Literal[
+        "starting",
+        "running",
+        "restarting",
+        "crash-looping",
+        "stopped",
+        "active",
+        "standby",
+        "lost",
+        "unknown",
+    ]
+    pid: int | None = None
+    restarts: int = 0
+    restarts_last_window: int = Field(0, description="restarts within window_seconds")
+    window_seconds: float | None = None
+    last_exit: str | None = Field(None, description="e.g. 'killed by SIGKILL'")
+    last_exit_at: float | None = None
+    updated_at: float
+
+
 class Health(BaseModel):
     status: Literal["ok", "degraded"]
     redis: bool
+    crash_looping: list[str] = Field(
+        default_factory=list,
+        description="components restarted too often (supervisor/name); the farm still serves",
+    )
 
 
 class Error(BaseModel):

@@ -1,12 +1,24 @@
 # mltfarm on one host: redis (AOF, password), api, scheduler, merger and N workers sharing
 # one result volume.  Copy .env.example to .env, set the secrets, then:
 #   docker compose -f deploy/compose.yaml --env-file deploy/.env up -d --scale worker=4
+#
+# Restart policies: every service is `unless-stopped`: docker restarts it after any exit
+# it did not ask for (a crash, the OOM killer, exit 0 of a worker whose slots all died), and
+# leaves it down after `docker compose stop`. None of them loses work by restarting:
+#   redis      AOF (fsync every second) brings the queue and job state back;
+#   api        stateless;
+#   scheduler  reconciles every active job from Redis, idempotently;
+#   merger     resumes from its checkpoint; a standby takes the lock when the TTL lapses;
+#   worker     its leases expire and its tasks go to other workers (fenced: a late result
+#              of the dead one is rejected).
+# Docker's backoff doubles up to a minute; `docker ps` shows the restart count, and
+# /v1/components the scheduler's and merger's heartbeats (`lost` when they stop).
 x-farm: &farm
   build:
     context: ..
     dockerfile: deploy/Dockerfile
   image: mltfarm:latest
-  restart: unless-stopped
+  restart: unless-stopped  # see above
   environment: &farm-env
     MLTFARM_REDIS_URL: redis://:${REDIS_PASSWORD:?set REDIS_PASSWORD in .env}@redis:6379/0
     MLTFARM_STORAGE_DIR: /data
@@ -21,7 +33,7 @@ x-farm: &farm
 services:
   redis:
     image: redis:7.2-alpine
-    restart: unless-stopped
+    restart: unless-stopped  # see above: AOF restores the state store
     command:
       - redis-server
       - --appendonly

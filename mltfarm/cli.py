@@ -385,89 +385,76 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _redis_component(exe: str, port: int, data: Path):
+    from mltfarm.services.supervisor import ComponentSpec
+
+    (data / "redis").mkdir(exist_ok=True)
+    argv = [exe, "--port", str(port), "--bind", "127.0.0.1", "--dir", str(data / "redis"),
+            "--appendonly", "yes", "--save", "", "--daemonize", "no"]  # fmt: skip
+    return ComponentSpec("redis", argv)
+
+
+def _component_publisher(url: str, namespace: str):
+    """Publishes the supervisor's component states to the state store (for the API)."""
+    state: dict[str, Any] = {}
+
+    def publish(records: list[dict[str, Any]], final: bool) -> None:
+        if "b" not in state:
+            from mltfarm.services.queue import open_backend
+
+            state["b"] = open_backend(url, namespace)
+        if final:  # the farm is going away: drop its records rather than leave them stale
+            state["b"].remove_components(records[0]["supervisor"] if records else "")
+        else:
+            state["b"].report_components(records)
+
+    return publish
+
+
 def cmd_farm(args: argparse.Namespace) -> int:
-    """Start a farm on this machine; Ctrl-C (or SIGTERM) stops it."""
+    """Start a farm on this machine and keep it running; Ctrl-C (or SIGTERM) stops it."""
     import secrets
     import shutil
-    import subprocess
 
-    import redis
+    from mltfarm.services.settings import FarmSettings
+    from mltfarm.services.supervisor import ComponentSpec, Supervisor
 
+    _logging(os.environ.get("MLTFARM_LOG_LEVEL", "INFO"))
     data = Path(args.data).resolve()
     data.mkdir(parents=True, exist_ok=True)
-    procs: list[tuple[str, subprocess.Popen]] = []
     env = dict(os.environ)
     token = env.get("MLTFARM_API_TOKEN") or secrets.token_urlsafe(24)
     env.update(MLTFARM_API_TOKEN=token, MLTFARM_STORAGE_DIR=str(data / "results"))
-    stop = threading.Event()
-    _stop_on_signals(stop.set, stop.set)
-    try:
-        url = args.redis
-        if not url:
-            exe = shutil.which("redis-server")
-            if exe is None:
-                raise CliError(
-                    "redis-server is not installed: install it (Debian: apt-get "
-                    "install redis-server) or pass --redis URL"
-                )
-            port = _free_port()
-            (data / "redis").mkdir(exist_ok=True)
-            rp = subprocess.Popen(
-                [
-                    exe,
-                    "--port",
-                    str(port),
-                    "--bind",
-                    "127.0.0.1",
-                    "--dir",
-                    str(data / "redis"),
-                    "--appendonly",
-                    "yes",
-                    "--save",
-                    "",
-                    "--daemonize",
-                    "no",
-                ],
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.STDOUT,
+    specs: list[ComponentSpec] = []
+    url = args.redis
+    if not url:
+        exe = shutil.which("redis-server")
+        if exe is None:
+            raise CliError(
+                "redis-server is not installed: install it (Debian: apt-get "
+                "install redis-server) or pass --redis URL"
             )
-            procs.append(("redis", rp))
-            url = f"redis://127.0.0.1:{port}/0"
-            r = redis.Redis.from_url(url)
-            for _ in range(100):
-                try:
-                    r.ping()
-                    break
-                except redis.ConnectionError:
-                    time.sleep(0.05)
-            else:
-                raise CliError("the private redis-server did not start")
-        env["MLTFARM_REDIS_URL"] = url
-        py = [sys.executable, "-m", "mltfarm.cli"]
-        workers = ["--procs", str(args.workers)] if args.workers else []
-        for name, cmd in (
-            ("api", [*py, "api", "--host", args.host, "--port", str(args.port)]),
-            ("scheduler", [*py, "scheduler"]),
-            ("merger", [*py, "merger"]),
-            ("worker", [*py, "worker", *workers]),
-        ):
-            procs.append((name, subprocess.Popen(cmd, env=env)))
-        print(f"mltfarm farm up: API http://{args.host}:{args.port}  redis {url}", flush=True)
-        print(f"export MLTFARM_API_TOKEN={token}", flush=True)
-        while not stop.wait(0.5):
-            for name, p in procs:
-                if p.poll() is not None:
-                    raise CliError(f"farm component '{name}' exited with code {p.returncode}")
-        return 0
-    finally:
-        for _name, p in reversed(procs):
-            if p.poll() is None:
-                p.terminate()
-        for _name, p in reversed(procs):
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        port = _free_port()
+        specs.append(_redis_component(exe, port, data))
+        url = f"redis://127.0.0.1:{port}/0"
+    env["MLTFARM_REDIS_URL"] = url
+    fs = FarmSettings(redis_url=url)
+    py = [sys.executable, "-m", "mltfarm.cli"]
+    workers = ["--procs", str(args.workers)] if args.workers else []
+    for name, cmd in (
+        ("api", [*py, "api", "--host", args.host, "--port", str(args.port)]),
+        ("scheduler", [*py, "scheduler"]),
+        ("merger", [*py, "merger"]),
+        ("worker", [*py, "worker", *workers]),
+    ):
+        specs.append(ComponentSpec(name, cmd, env, stop_timeout=fs.shutdown_grace_seconds + 15))
+    sup = Supervisor(specs, fs.supervisor_config(), _component_publisher(url, fs.namespace))
+    _stop_on_signals(sup.stop, sup.stop)
+    print(f"mltfarm farm up: API http://{args.host}:{args.port}  redis {url}", flush=True)
+    print(f"export MLTFARM_API_TOKEN={token}", flush=True)
+    sup.start()
+    sup.run()
+    return 0
 
 
 COMMANDS = {

@@ -205,6 +205,12 @@ class Job:
     width: int = 0
     height: int = 0
     counts: dict[str, float] = field(default_factory=dict)
+    # the merger's own counts, written when the job is done: units in the image, units
+    # added more than once, planned units missing from it, replayed results it ignored
+    merge_units: int = 0
+    merge_twice: int = 0
+    merge_lost: int = 0
+    merge_duplicates: int = 0
 
     _JSON = ("settings", "bootstrap_ranges")
     _INT = (
@@ -217,6 +223,10 @@ class Job:
         "running",
         "width",
         "height",
+        "merge_units",
+        "merge_twice",
+        "merge_lost",
+        "merge_duplicates",
     )
     _FLOAT = ("cost_total", "cost_done", "created_at")
     _OPT_FLOAT = ("b", "started_at", "finished_at", "deadline")

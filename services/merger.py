@@ -28,14 +28,18 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from .jobs import JobState
 from .queue.base import TRANSIENT, Backend
 from .settings import FarmSettings, load_kernel
 from .storage import Storage, decode_result, encode_result
+from .supervisor import ServiceHeartbeat
 
 log = logging.getLogger("mltfarm.merger")
-_HDR = struct.Struct("<8sQ")
-_MAGIC = b"MLTFMRG1"
+_HDR = struct.Struct("<8sQQ")
+_MAGIC = b"MLTFMRG2"  # then n int32 fold counts, then the prefix's result bytes
+_MAGIC_V1 = b"MLTFMRG1"
 
 
 @dataclass
@@ -54,6 +58,10 @@ class JobMerge:
     ckpt_k: int = 0
     last_preview: float = 0.0
     last_ckpt: float = 0.0
+    # how often each unit was added into the canonical sum (checkpointed with it): the
+    # merger's own count of units lost (0) and folded twice (> 1)
+    folds: Any = None
+    duplicates: int = 0
 
 
 class Merger:
@@ -113,14 +121,10 @@ class Merger:
             norm,
             job.n_units,
         )
+        js.folds = np.zeros(job.n_units, np.int32)
         ck = self.storage.checkpoint_rel(job_id)
         if self.storage.exists(ck):
-            data = self.storage.read_bytes(ck)
-            magic, kk = _HDR.unpack_from(data)
-            if magic == _MAGIC:
-                js.prefix_k = js.ckpt_k = int(kk)
-                js.prefix = self.fold(None, decode_result(k, data[_HDR.size :]))
-                js.seen = set(range(js.prefix_k))
+            self._load_checkpoint(js, self.storage.read_bytes(ck))
         self.jobs[job_id] = js
         for i in self.backend.done_indices(job_id, "u"):
             if i >= js.prefix_k:
@@ -133,10 +137,25 @@ class Merger:
         )
         return js
 
+    def _load_checkpoint(self, js: JobMerge, data: bytes) -> None:
+        magic, kk, n = _HDR.unpack_from(data)
+        if magic == _MAGIC and n == js.n_units:
+            off = _HDR.size + 4 * n
+            js.folds = np.frombuffer(data, np.int32, n, _HDR.size).copy()
+        elif magic == _MAGIC_V1:  # written before the fold counts: units 0..k-1 once each
+            kk, off = struct.unpack_from("<Q", data, 8)[0], 16
+            js.folds[:kk] = 1
+        else:
+            raise ValueError(f"job {js.job_id}: unknown merge checkpoint format {magic!r}")
+        js.prefix_k = js.ckpt_k = int(kk)
+        js.prefix = self.fold(None, decode_result(self.kernel, data[off:]))
+        js.seen = set(range(js.prefix_k))
+
     # -- merging ----------------------------------------------------------------------------------
     def _add(self, js: JobMerge, idx: int, path: str | None = None) -> None:
         if idx in js.seen:
             self.duplicates += 1
+            js.duplicates += 1
             return
         t0 = time.perf_counter()
         r = self._load(js, idx, path)
@@ -144,8 +163,7 @@ class Merger:
             return
         js.seen.add(idx)
         if idx == js.prefix_k:
-            js.prefix = self.fold(js.prefix, r)
-            js.prefix_k += 1
+            self._fold_unit(js, idx, r)
         elif js.cache_bytes + r.film.nbytes <= self.settings.merge_cache_bytes:
             js.cache[idx] = r
             js.cache_bytes += r.film.nbytes
@@ -166,18 +184,24 @@ class Merger:
             acc.counts[k] = acc.counts.get(k, 0.0) + float(v)
         return acc
 
+    def _fold_unit(self, js: JobMerge, idx: int, r) -> None:
+        """Unit ``idx`` (the next in canonical order) into the prefix sum."""
+        js.prefix = self.fold(js.prefix, r)
+        js.folds[idx] += 1
+        js.prefix_k += 1
+
     def _advance(self, js: JobMerge) -> None:
         while js.prefix_k in js.seen:
             r = self._load(js, js.prefix_k)
             if r is None:
                 return
-            js.prefix = self.fold(js.prefix, r)
-            js.prefix_k += 1
+            self._fold_unit(js, js.prefix_k, r)
 
     def checkpoint(self, js: JobMerge) -> None:
         if js.prefix is None or js.prefix_k == js.ckpt_k:
             return
-        data = _HDR.pack(_MAGIC, js.prefix_k) + encode_result(js.prefix)
+        head = _HDR.pack(_MAGIC, js.prefix_k, len(js.folds)) + js.folds.tobytes()
+        data = head + encode_result(js.prefix)
         self.storage.write_bytes(self.storage.checkpoint_rel(js.job_id), data, fsync=True)
         if not self.settings.keep_unit_results:
             for i in range(js.ckpt_k, js.prefix_k):
@@ -231,6 +255,7 @@ class Merger:
             if r is None:
                 return False
             total = self.fold(total, r)
+            js.folds[i] += 1
         if total is None:
             self.backend.fail_job(job_id, "no unit results to merge")
             return False
@@ -252,12 +277,23 @@ class Merger:
             out[f"result_{ext}"] = rel
         self.preview(js, final=total)  # the final image as the last preview
         out["preview_png"] = self.storage.preview_rel(job_id)
+        out.update(self._merge_counts(js, job.n_units - job.units_dropped))
         ok = self.backend.transition(job_id, (JobState.MERGING,), JobState.DONE, out)
         if ok and not self.settings.keep_unit_results:
             self.storage.cleanup_intermediates(job_id)
         self.jobs.pop(job_id, None)
         log.info("job %s: done (%d units) -> %s", job_id, len(done), out["result_exr"])
         return ok
+
+    @staticmethod
+    def _merge_counts(js: JobMerge, expected: int) -> dict[str, int]:
+        folded = int(np.count_nonzero(js.folds))
+        return {
+            "merge_units": folded,
+            "merge_twice": int(np.count_nonzero(js.folds > 1)),
+            "merge_lost": max(0, expected - folded),
+            "merge_duplicates": js.duplicates,
+        }
 
     # -- loop -------------------------------------------------------------------------------------
     def handle(self, ev: dict[str, str]) -> None:
@@ -314,7 +350,9 @@ class Merger:
         ttl = int(self.settings.lease_seconds * 1000)
         block_ms = max(1, int(min(self.settings.tick_seconds, 1.0) * 1000))
         last_tick, have_lock = 0.0, False
+        hb = ServiceHeartbeat(self.backend, "merger")
         while not stop.is_set():
+            hb.beat("active" if have_lock else "standby")
             try:
                 if not self.backend.acquire_lock("merger", self.owner, ttl):
                     if have_lock:
@@ -344,3 +382,4 @@ class Merger:
                 log.exception("final checkpoint of %s failed", js.job_id)
         with contextlib.suppress(*TRANSIENT):
             self.backend.release_lock("merger", self.owner)
+        hb.stop()

@@ -59,6 +59,13 @@ Workers
       ``tasks_done``, ``tasks_failed``.
   ``{ns}:workers`` (sorted set)   worker id -> last heartbeat (unix seconds).
 
+Components
+  ``{ns}:components`` (hash)
+      ``<supervisor>/<name>`` -> JSON status of a farm component: the states ``farm up``'s
+      supervisor publishes (running, restarting, crash-looping; restarts, last exit) and the
+      scheduler's and merger's own heartbeats (``supervisor`` = ``self``). Read by
+      ``/healthz`` and ``/v1/components``; records a day old are pruned.
+
 Coordination and metrics
   ``{ns}:lock:merger`` / ``{ns}:lock:scheduler`` (string, PX TTL)
       Owner token of the active merger / scheduler; a standby takes over when it expires.
@@ -77,6 +84,7 @@ WORKER_GROUP = "workers"
 EVENT_GROUPS = ("scheduler", "merger")
 TASK_SECONDS_BUCKETS = (1, 5, 10, 30, 60, 120, 300, 600)
 WORKER_TTL_SECONDS = 86400
+COMPONENT_TTL_SECONDS = 86400
 
 
 class Keys:
@@ -133,6 +141,10 @@ class Keys:
     @property
     def workers(self) -> str:
         return f"{self.ns}:workers"
+
+    @property
+    def components(self) -> str:
+        return f"{self.ns}:components"
 
     def lock(self, name: str) -> str:
         return f"{self.ns}:lock:{name}"

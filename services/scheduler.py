@@ -24,6 +24,7 @@ import time
 from .jobs import Job, JobState
 from .queue.base import TRANSIENT, Backend
 from .settings import FarmSettings
+from .supervisor import ServiceHeartbeat
 
 log = logging.getLogger("mltfarm.scheduler")
 
@@ -112,7 +113,9 @@ class Scheduler:
     def run(self, stop: threading.Event) -> None:
         last_tick = 0.0
         block_ms = max(1, int(self.settings.tick_seconds * 1000))
+        hb = ServiceHeartbeat(self.backend, "scheduler")
         while not stop.is_set():
+            hb.beat()
             try:
                 events = self.backend.read_events("scheduler", self.consumer, 200, block_ms)
                 seen = []
@@ -132,3 +135,4 @@ class Scheduler:
             except Exception:
                 log.exception("scheduler loop error")
                 stop.wait(1.0)
+        hb.stop()

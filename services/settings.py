@@ -44,6 +44,12 @@ class FarmSettings(BaseSettings):
     # scheduler
     tick_seconds: float = Field(0.5, gt=0.0)
 
+    # supervision (farm up): restart backoff, and when a component counts as crash-looping
+    restart_backoff_seconds: float = Field(0.5, gt=0.0, le=60.0)
+    restart_backoff_max_seconds: float = Field(30.0, gt=0.0, le=600.0)
+    crash_loop_restarts: int = Field(5, ge=1, le=1000)
+    crash_loop_window_seconds: float = Field(60.0, gt=0.0)
+
     # input limits (the API rejects anything above with a 4xx)
     max_width: int = Field(4096, ge=1)
     max_height: int = Field(4096, ge=1)
@@ -72,6 +78,17 @@ class FarmSettings(BaseSettings):
     def heartbeat(self) -> float:
         assert self.heartbeat_seconds is not None
         return self.heartbeat_seconds
+
+    def supervisor_config(self):
+        from .supervisor import SupervisorConfig
+
+        return SupervisorConfig(
+            backoff_initial=self.restart_backoff_seconds,
+            backoff_max=max(self.restart_backoff_seconds, self.restart_backoff_max_seconds),
+            stable_seconds=self.crash_loop_window_seconds / 2,
+            crash_loop_restarts=self.crash_loop_restarts,
+            crash_loop_window=self.crash_loop_window_seconds,
+        )
 
 
 @lru_cache(maxsize=1)

@@ -5,18 +5,33 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
+from mltfarm.services.queue.base import TRANSIENT
 
 from ..deps import BackendDep, require_token
 from ..metrics import render_metrics
 from ..schemas import Error, Health
+from .components import component_views
 
 router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", response_model=Health, responses={503: {"model": Health}})
 def healthz(backend: BackendDep):
+    """200 while the API can serve (a crash-looping component makes it ``degraded`` and is
+    named, but the API and the rest of the farm still work); 503 without the state store."""
     ok = backend.ping()
-    body = Health(status="ok" if ok else "degraded", redis=ok)
+    looping: list[str] = []
+    if ok:
+        try:
+            looping = [
+                f"{c.supervisor or c.instance}/{c.name}"
+                for c in component_views(backend.list_components())
+                if c.state == "crash-looping"
+            ]
+        except TRANSIENT:
+            ok = False
+    status = "ok" if ok and not looping else "degraded"
+    body = Health(status=status, redis=ok, crash_looping=looping)
     return body if ok else JSONResponse(body.model_dump(), status_code=503)
 
 

@@ -61,6 +61,12 @@ def seconds_bucket(secs: float) -> str:
     return "+Inf"
 
 
+def component_key(rec: dict[str, Any]) -> str:
+    """``<supervisor>/<name>`` for supervised processes, ``<instance>/<name>`` for the
+    heartbeats services write themselves."""
+    return f"{rec.get('supervisor') or rec.get('instance') or 'self'}/{rec['name']}"
+
+
 @dataclass(frozen=True)
 class ClaimedTask:
     job_id: str
@@ -140,6 +146,11 @@ class Backend(Protocol):
     def list_workers(self) -> list[dict[str, Any]]: ...
     def live_worker_ids(self, max_age: float) -> list[str]: ...
     def worker_failures(self, job_id: str) -> dict[str, int]: ...
+
+    # components (farm up's supervisor, scheduler and merger heartbeats) ------------------------
+    def report_components(self, records: list[dict[str, Any]]) -> None: ...
+    def remove_components(self, supervisor: str) -> None: ...
+    def list_components(self) -> list[dict[str, Any]]: ...
 
     # events, locks, metrics --------------------------------------------------------------------
     def read_events(

@@ -11,7 +11,7 @@ from typing import Any
 
 from ..jobs import TERMINAL, Job
 from ..redis_keys import DEFAULT_PRIORITY, PRIORITIES
-from .base import ClaimedTask, Outcome, QueueConfig, seconds_bucket
+from .base import ClaimedTask, Outcome, QueueConfig, component_key, seconds_bucket
 
 
 class MemoryBackend:
@@ -35,6 +35,7 @@ class MemoryBackend:
         self.cursors: dict[str, int] = {}
         self.locks: dict[str, tuple[str, float]] = {}
         self.counters: dict[str, float] = {}
+        self.components: dict[str, dict[str, Any]] = {}
 
     # -- helpers ---------------------------------------------------------------------------------
     def _emit(self, **f: Any) -> None:
@@ -441,6 +442,21 @@ class MemoryBackend:
     def worker_failures(self, job_id: str) -> dict[str, int]:
         with self._lock:
             return dict(self.wfail.get(job_id, {}))
+
+    # -- components ------------------------------------------------------------------------------
+    def report_components(self, records: list[dict[str, Any]]) -> None:
+        with self._lock:
+            for r in records:
+                self.components[component_key(r)] = copy.deepcopy(r)
+
+    def remove_components(self, supervisor: str) -> None:
+        with self._lock:
+            for k in [k for k in self.components if k.startswith(supervisor + "/")]:
+                del self.components[k]
+
+    def list_components(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return [copy.deepcopy(self.components[k]) for k in sorted(self.components)]
 
     # -- events, locks, metrics ------------------------------------------------------------------
     def read_events(self, group, consumer, count, block_ms):

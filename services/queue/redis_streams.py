@@ -11,13 +11,14 @@ import redis
 
 from ..jobs import TERMINAL, Job
 from ..redis_keys import (
+    COMPONENT_TTL_SECONDS,
     EVENT_GROUPS,
     WORKER_GROUP,
     WORKER_TTL_SECONDS,
     Keys,
 )
 from . import lua
-from .base import ClaimedTask, Outcome, QueueConfig, seconds_bucket
+from .base import ClaimedTask, Outcome, QueueConfig, component_key, seconds_bucket
 
 
 class RedisBackend:
@@ -303,6 +304,35 @@ class RedisBackend:
 
     def worker_failures(self, job_id: str) -> dict[str, int]:
         return {k: int(v) for k, v in self.r.hgetall(self.k.wfail(job_id)).items()}
+
+    # -- components ------------------------------------------------------------------------------
+    def report_components(self, records: list[dict[str, Any]]) -> None:
+        if records:
+            self.r.hset(
+                self.k.components,
+                mapping={component_key(r): json.dumps(r) for r in records},
+            )
+
+    def remove_components(self, supervisor: str) -> None:
+        names = [f for f in self.r.hkeys(self.k.components) if f.startswith(supervisor + "/")]
+        if names:
+            self.r.hdel(self.k.components, *names)
+
+    def list_components(self) -> list[dict[str, Any]]:
+        out, old = [], []
+        now = time.time()
+        for f, v in self.r.hgetall(self.k.components).items():
+            try:
+                rec = json.loads(v)
+            except ValueError:
+                rec = {}
+            if not rec or now - float(rec.get("updated_at", 0)) > COMPONENT_TTL_SECONDS:
+                old.append(f)
+            else:
+                out.append(rec)
+        if old:
+            self.r.hdel(self.k.components, *old)
+        return sorted(out, key=component_key)
 
     # -- events, locks, metrics ------------------------------------------------------------------
     def read_events(self, group, consumer, count, block_ms):

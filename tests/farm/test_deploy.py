@@ -49,6 +49,8 @@ def test_compose_structure():
     redis_cmd = " ".join(svc["redis"]["command"])
     assert "--appendonly yes" in redis_cmd and "--requirepass" in redis_cmd
     assert "replicas" in svc["worker"]["deploy"]
+    for name in ("redis", "api", "scheduler", "merger", "worker"):
+        assert svc[name]["restart"] == "unless-stopped", name
     for name in ("api", "scheduler", "merger", "worker"):
         s = svc[name]
         assert any(str(v).startswith("results:/data") for v in s["volumes"]), name

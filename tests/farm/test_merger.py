@@ -131,6 +131,8 @@ def test_restart_mid_job_loses_and_doubles_nothing(farm):
     assert j.state == JobState.DONE
     img, _ = fk._farm_imageio.read_exr(str(st.path(j.result_exr)))
     assert img.tobytes() == _reference(scene, s, n).tobytes()
+    # the merger's own counts, carried through its checkpoint across the crash
+    assert (j.merge_units, j.merge_twice, j.merge_lost) == (n, 0, 0)
 
 
 def test_lost_result_file_is_run_again(farm):
@@ -170,3 +172,15 @@ def test_fold_equals_the_kernels_merge_films_bitwise(tmp_path):
     ref = k.merge_films(rs)
     assert acc.film.tobytes() == ref.film.tobytes() and acc.counts == ref.counts
     assert rs[0].film[0, 0, 0] == 0 and np.signbit(rs[0].film[0, 0, 0])  # inputs untouched
+
+
+def test_merge_counts_see_a_unit_folded_twice_and_one_missing():
+    from mltfarm.services.merger import JobMerge
+
+    js = JobMerge("j", None, None, None, 4, folds=np.array([1, 2, 0, 1], np.int32), duplicates=3)
+    assert Merger._merge_counts(js, expected=4) == {
+        "merge_units": 3,
+        "merge_twice": 1,
+        "merge_lost": 1,
+        "merge_duplicates": 3,
+    }
