@@ -18,7 +18,8 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 import mltfarm
 
-from .routes import components, health, jobs, workers
+from . import ui
+from .routes import components, health, jobs, scenes, tasks, workers
 
 DESCRIPTION = """Submit Metropolis light transport jobs, watch them render, download EXRs.
 
@@ -73,8 +74,11 @@ def create_app(settings: FarmSettings | None = None, backend=None) -> FastAPI:
     app.state.kernel = None
     app.include_router(health.router)
     app.include_router(jobs.router)
+    app.include_router(tasks.router)
+    app.include_router(scenes.router)
     app.include_router(workers.router)
     app.include_router(components.router)
+    ui.install(app)
     app.add_middleware(BodyLimit, limit=fs.max_upload_bytes)
 
     @app.exception_handler(RequestValidationError)

@@ -194,6 +194,7 @@ class Job:
     running: int = 0
     norm: str = ""
     b: float | None = None
+    b_se: float | None = None
     created_at: float = 0.0
     started_at: float | None = None
     finished_at: float | None = None
@@ -229,7 +230,7 @@ class Job:
         "merge_duplicates",
     )
     _FLOAT = ("cost_total", "cost_done", "created_at")
-    _OPT_FLOAT = ("b", "started_at", "finished_at", "deadline")
+    _OPT_FLOAT = ("b", "b_se", "started_at", "finished_at", "deadline")
 
     def to_fields(self) -> dict[str, str]:
         d = asdict(self)

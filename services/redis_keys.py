@@ -12,7 +12,8 @@ Jobs
       ``settings`` (JSON), ``scene_hash``, ``scene_name``, ``n_bootstrap``, ``n_units``,
       ``bootstrap_ranges`` (JSON), ``bootstrap_done``, ``units_done``, ``units_dropped``,
       ``running`` (tasks holding a lease), ``cost_total``/``cost_done`` (relative unit cost,
-      for the ETA), ``norm`` (path of the normalization in the result store), ``b``,
+      for the ETA), ``norm`` (path of the normalization in the result store), ``b`` and
+      ``b_se`` (its standard error),
       ``created_at``/``started_at``/``finished_at``/``deadline`` (unix seconds), ``error``,
       ``result_exr``/``result_png``/``preview_png`` (paths relative to the result store),
       ``c:<name>`` (sums of the kernel's unit counts: samples, mutations, rays, ...).

@@ -77,6 +77,7 @@ class TaskRunner:
                 data = norm.to_bytes() if norm is not None else b""
                 if norm is not None:
                     extra["b"] = repr(float(norm.b))
+                    extra["b_se"] = repr(float(getattr(norm, "b_se", 0.0)))
             elif op == "unit":
                 norm = None
                 if req.get("norm"):

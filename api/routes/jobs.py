@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+import time
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -15,9 +16,19 @@ from mltfarm.services.jobs import TERMINAL, JobState
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
+from ..conditional import NO_CACHE, json_response, matches, not_modified, weak_etag
 from ..deps import BackendDep, SettingsDep, StorageDep, get_kernel, require_token
 from ..intake import InputError, Intake, validation_message
-from ..schemas import Error, JobCreate, JobList, JobPublic, JobSettings, JobStateName
+from ..schemas import (
+    CLOCK_FIELDS,
+    JOB_LIST_CLOCK_FIELDS,
+    Error,
+    JobCreate,
+    JobList,
+    JobPublic,
+    JobSettings,
+    JobStateName,
+)
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
 JobId = Annotated[str, PathParam(pattern=r"^[A-Za-z0-9_.-]{1,64}$")]
@@ -150,22 +161,40 @@ async def _save(up: UploadFile, path: Path) -> None:
             f.write(chunk)
 
 
-@router.get("", response_model=JobList, responses=ERRORS, summary="List jobs, newest first")
+COND = {304: {"description": "Not modified (If-None-Match matched the ETag)"}}
+
+
+@router.get(
+    "",
+    response_model=JobList,
+    responses={**ERRORS, **COND},
+    summary="List jobs, newest first",
+    description="Answers 304 to an If-None-Match with the current (weak) ETag.",
+)
 def list_jobs(
+    request: Request,
     backend: BackendDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0, le=1_000_000)] = 0,
     state: JobStateName | None = None,
-) -> JobList:
+) -> Response:
     jobs = backend.list_jobs(limit=limit if state is None else 10_000, offset=offset)
     if state is not None:
         jobs = [j for j in jobs if j.state == state][:limit]
-    return JobList(jobs=[JobPublic.from_job(j) for j in jobs], count=len(jobs))
+    now = time.time()
+    out = JobList(jobs=[JobPublic.from_job(j, now) for j in jobs], count=len(jobs))
+    return json_response(request, out, exclude=JOB_LIST_CLOCK_FIELDS)
 
 
-@router.get("/{job_id}", response_model=JobPublic, responses=ERRORS, summary="A job's state")
-def get_job(job_id: JobId, backend: BackendDep) -> JobPublic:
-    return JobPublic.from_job(_get(backend, job_id))
+@router.get(
+    "/{job_id}",
+    response_model=JobPublic,
+    responses={**ERRORS, **COND},
+    summary="A job's state",
+    description="Answers 304 to an If-None-Match with the current (weak) ETag.",
+)
+def get_job(request: Request, job_id: JobId, backend: BackendDep) -> Response:
+    return json_response(request, JobPublic.from_job(_get(backend, job_id)), CLOCK_FIELDS)
 
 
 def _file(storage, rel: str, media: str, name: str) -> FileResponse:
@@ -204,13 +233,26 @@ def result_png(job_id: JobId, backend: BackendDep, storage: StorageDep) -> FileR
     "/{job_id}/preview.png",
     response_class=FileResponse,
     summary="The progressive preview (the final image once done)",
-    responses={**ERRORS, 200: {"content": {"image/png": {}}}},
+    description="Answers 304 to an If-None-Match with the current ETag, so a page can poll it.",
+    responses={**ERRORS, **COND, 200: {"content": {"image/png": {}}}},
 )
-def preview_png(job_id: JobId, backend: BackendDep, storage: StorageDep) -> FileResponse:
+def preview_png(
+    request: Request, job_id: JobId, backend: BackendDep, storage: StorageDep
+) -> Response:
     job = _get(backend, job_id)
     rel = job.result_png if job.state == JobState.DONE else job.preview_png
+    if not rel or not storage.exists(rel):
+        raise HTTPException(404, detail="not available yet")
+    try:
+        st = storage.path(rel).stat()
+    except OSError as e:  # replaced by a newer preview between the calls
+        raise HTTPException(404, detail="not available yet") from e
+    etag = weak_etag(f"{rel}:{st.st_mtime_ns}:{st.st_size}".encode())
+    if matches(request, etag):
+        return not_modified(etag)
     r = _file(storage, rel, "image/png", f"{job.id}-preview.png")
-    r.headers["Cache-Control"] = "no-store"
+    r.headers["ETag"] = etag
+    r.headers["Cache-Control"] = NO_CACHE
     return r
 
 

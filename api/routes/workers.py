@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import time
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request, Response
+from pydantic import TypeAdapter
 
+from ..conditional import conditional_json
 from ..deps import BackendDep, SettingsDep, require_token
 from ..schemas import Error, WorkerPublic
 
@@ -15,10 +17,19 @@ router = APIRouter(prefix="/v1/workers", tags=["workers"], dependencies=[Depends
 @router.get(
     "",
     response_model=list[WorkerPublic],
-    responses={401: {"model": Error}},
+    responses={401: {"model": Error}, 304: {"description": "Not modified"}},
     summary="Workers seen in the last day",
+    description="A worker whose heartbeat is older than 3 heartbeat periods + 5 s is 'lost'. "
+    "Answers 304 to an If-None-Match with the current ETag.",
 )
-def list_workers(backend: BackendDep, fs: SettingsDep) -> list[WorkerPublic]:
+def list_workers(request: Request, backend: BackendDep, fs: SettingsDep) -> Response:
+    return conditional_json(request, _LIST.dump_json(worker_list(backend, fs)))
+
+
+_LIST = TypeAdapter(list[WorkerPublic])
+
+
+def worker_list(backend, fs) -> list[WorkerPublic]:
     now = time.time()
     out = []
     for w in backend.list_workers():

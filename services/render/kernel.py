@@ -106,7 +106,7 @@ class _Blob:
                     kw["counts"] = {
                         k: float(v) for k, v in zip(keys, z["__counts_vals"], strict=True)
                     }
-                else:
+                elif f.name in z.files:  # fields added later keep their defaults
                     v = z[f.name]
                     kw[f.name] = v.item() if v.ndim == 0 else v
             return cls(**kw)
@@ -136,6 +136,7 @@ class Normalization(_Blob):
     b_n: np.ndarray = field(default_factory=lambda: np.zeros(1))  # (M+1,) sample counts
     # (chains,) float64 splat gain per chain (mmlt: b_d n / (b n_d)); empty means all 1
     chain_gain: np.ndarray = field(default_factory=lambda: np.ones(0))
+    b_se: float = 0.0  # standard error of b from the bootstrap samples' spread
 
 
 # -- scene loading and per-process context ------------------------------------------------

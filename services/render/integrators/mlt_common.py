@@ -253,14 +253,18 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
     direct = float(sum(p.direct for p in parts))
     b_d = per_length_b(b_sum, b_n, direct)
     b = normalization_b(direct, b_sum, b_n)
+    first = 0
     if min_edges(s, scene) > 1:  # b is then the chains' share only
-        b_d[: min_edges(s, scene)] = 0.0
+        first = min_edges(s, scene)
+        b_d[:first] = 0.0
         b = float(b_d.sum())
+    b_se = normalization_se(est, bucket, M, first)
     start, gain = chain_starts(s, w, b_d, b, M, scene)
     depth0 = _depth_of(s, start, M)
     chain_depth = depth0 if depth0 is not None else np.zeros(s.chains, np.int64)
     return Normalization(b=b, chain_start=start, chain_depth=chain_depth.astype(np.int64),
-                         direct=direct, b_sum=b_sum, b_n=b_n, chain_gain=gain)  # fmt: skip
+                         direct=direct, b_sum=b_sum, b_n=b_n, chain_gain=gain,
+                         b_se=b_se)  # fmt: skip
 
 
 def chain_starts(s: Any, w: np.ndarray, b_d: np.ndarray, b: float, M: int, scene: Any
@@ -387,6 +391,19 @@ def normalization_b(direct: float, b_sum: np.ndarray, b_n: np.ndarray) -> float:
     """b = direct emission + sum over buckets of their mean estimate."""
     used = b_n > 0
     return float(direct + np.sum(b_sum[used] / b_n[used]))
+
+
+def normalization_se(est: np.ndarray, bucket: np.ndarray, M: int, first: int = 0) -> float:
+    """Standard error of b's Monte Carlo part: sqrt(sum over buckets d >= first of
+    var(est_d) / n_d), est (n,) float64 per-sample estimates, bucket (n,) their bucket.
+    The direct-emission grid is a fixed quadrature: it adds no sampling variance. The
+    film-position columns are stratified, so the i.i.d. formula errs on the high side."""
+    var = 0.0
+    for d in range(first, M + 1):
+        e = est[bucket == d]
+        if e.size > 1:
+            var += float(np.var(e, ddof=1)) / e.size
+    return math.sqrt(var)
 
 
 def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
