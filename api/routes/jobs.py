@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -161,7 +162,9 @@ async def _save(up: UploadFile, path: Path) -> None:
             f.write(chunk)
 
 
-COND = {304: {"description": "Not modified (If-None-Match matched the ETag)"}}
+COND: dict[int | str, dict[str, Any]] = {
+    304: {"description": "Not modified (If-None-Match matched the ETag)"}
+}
 
 
 @router.get(
@@ -244,16 +247,23 @@ def preview_png(
     if not rel or not storage.exists(rel):
         raise HTTPException(404, detail="not available yet")
     try:
-        st = storage.path(rel).stat()
-    except OSError as e:  # replaced by a newer preview between the calls
+        etag = _preview_etag(rel, os.stat(storage.path(rel)))
+        if matches(request, etag):
+            return not_modified(etag)
+        # The merger replaces the file (os.replace) while pages read it: read it whole
+        # from one open file, so the bytes, their length and the ETag all belong together.
+        with open(storage.path(rel), "rb") as f:
+            etag = _preview_etag(rel, os.fstat(f.fileno()))
+            data = f.read()
+    except FileNotFoundError as e:
         raise HTTPException(404, detail="not available yet") from e
-    etag = weak_etag(f"{rel}:{st.st_mtime_ns}:{st.st_size}".encode())
-    if matches(request, etag):
-        return not_modified(etag)
-    r = _file(storage, rel, "image/png", f"{job.id}-preview.png")
-    r.headers["ETag"] = etag
-    r.headers["Cache-Control"] = NO_CACHE
-    return r
+    headers = {"ETag": etag, "Cache-Control": NO_CACHE,
+               "Content-Disposition": f'inline; filename="{job.id}-preview.png"'}  # fmt: skip
+    return Response(data, media_type="image/png", headers=headers)
+
+
+def _preview_etag(rel: str, st: os.stat_result) -> str:
+    return weak_etag(f"{rel}:{st.st_ino}:{st.st_mtime_ns}:{st.st_size}".encode())
 
 
 @router.post(

@@ -107,8 +107,8 @@ async def list_tasks(
 def history(job: Job, tasks: list[TaskPublic]) -> ProgressHistory:
     """Cumulative progress at each task's finish time (render units weighted by cost)."""
     done = sorted(
-        (t for t in tasks if t.state == "done" and t.finished_at is not None),
-        key=lambda t: (t.finished_at, t.id),
+        ((t.finished_at, t) for t in tasks if t.state == "done" and t.finished_at is not None),
+        key=lambda x: (x[0], x[1].id),
     )
     total = job.cost_total or float(job.n_units) or 1.0
     points: list[ProgressPoint] = []
@@ -116,13 +116,13 @@ def history(job: Job, tasks: list[TaskPublic]) -> ProgressHistory:
         points.append(ProgressPoint(t=job.started_at, tasks_done=0, units_done=0, fraction=0.0))
     n_tasks = n_units = 0
     cost = 0.0
-    for t in done:
+    for at, t in done:
         n_tasks += 1
         if t.kind == "unit":
             n_units += 1
             cost += t.cost if t.cost is not None else 1.0
         frac = min(1.0, cost / total)
-        points.append(ProgressPoint(t=t.finished_at, tasks_done=n_tasks, units_done=n_units,
+        points.append(ProgressPoint(t=at, tasks_done=n_tasks, units_done=n_units,
                                     fraction=frac))  # fmt: skip
     if job.state == JobState.DONE and job.finished_at:
         points.append(ProgressPoint(t=job.finished_at, tasks_done=n_tasks, units_done=n_units,

@@ -124,6 +124,7 @@ class BootstrapPart(_Blob):
     weights: np.ndarray  # (stop-start,) float64 chain-start resampling weights I(x)
     estimates: np.ndarray  # (stop-start,) float64 per-sample estimates of b (paths > 1 edge)
     direct: float = 0.0  # b's share from directly visible emitters (the part at 0 only)
+    direct_var: float = 0.0  # the variance of that estimate (collapsed strata, see b_se)
 
 
 @dataclass

@@ -29,11 +29,16 @@ pytestmark = pytest.mark.browser
 
 
 def _need_browser() -> None:
+    # On a developer's machine a missing piece skips; in CI (.ci/run installs them) it fails.
+    miss = pytest.fail if os.environ.get("CI") else pytest.skip
     if shutil.which("redis-server") is None:
-        pytest.skip("redis-server is not installed")
+        miss("redis-server is not installed")
     if not Path(CHROMIUM).exists():
-        pytest.skip(f"{CHROMIUM} is missing (Debian: apt-get install chromium)")
-    pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+        miss(f"{CHROMIUM} is missing (Debian: apt-get install chromium)")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        miss("playwright is not installed (pip install -e '.[dev]')")
 
 
 @pytest.fixture(scope="session")

@@ -185,26 +185,32 @@ def run_bootstrap(ctx: SceneContext, s: Any, start: int, stop: int) -> Any:
             I_all = I - direct  # strategy (0, 2) comes first; b adds it from the grid
         weights[b0 - start : b1 - start] = _finite_positive(I)
         estimates[b0 - start : b1 - start] = _finite_positive(I_all)
-    direct = direct_emission(ctx, s.seed) if start == 0 else 0.0
-    return BootstrapPart(start=start, weights=weights, estimates=estimates, direct=direct)
+    direct, direct_var = direct_emission(ctx, s.seed) if start == 0 else (0.0, 0.0)
+    return BootstrapPart(start=start, weights=weights, estimates=estimates, direct=direct,
+                         direct_var=direct_var)  # fmt: skip
 
 
 DIRECT_RAYS = 1 << 20
 
 
-def direct_emission(ctx: SceneContext, seed: int) -> float:
-    """Mean luminance of emitters seen directly by the camera (paths of one edge).
+def direct_emission(ctx: SceneContext, seed: int) -> tuple[float, float]:
+    """Mean luminance of emitters seen directly by the camera (paths of one edge), and
+    the variance of that mean.
 
     Estimated with about DIRECT_RAYS stratified, jittered camera rays instead of from
     the bootstrap samples: a light covering a few pixels is hit by very few of
-    those, which made b the noisiest number of the whole render.
+    those, which made b the noisiest number of the whole render. Each (pixel, cell)
+    stratum has one ray, so the variance comes from collapsed strata: the squared
+    differences between the rays of cells 2m and 2m+1 of the same pixel (an upper
+    estimate; with an odd number of cells the last one's share is extrapolated).
     """
     cam = ctx.camera
     if not (ctx.lights.has_area or ctx.lights.env_ids.size):
-        return 0.0
-    total = 0.0
+        return 0.0, 0.0
+    total = sq = 0.0
     n_pix = cam.n_pixels
     side = int(np.clip(np.sqrt(DIRECT_RAYS / n_pix), 2, 8))
+    held: dict[int, np.ndarray] = {}  # chunk -> luminances of cell 2m, until cell 2m+1
     for j in range(side * side):
         cell = np.array([j % side, j // side], dtype=np.float64)
         for p0 in range(0, n_pix, 1 << 18):
@@ -216,8 +222,15 @@ def direct_emission(ctx: SceneContext, seed: int) -> float:
             em = hit.valid & (hit.light >= 0)
             L[em] = ctx.lights.le_area(hit.light[em].astype(np.int64), hit.ng[em], -d[em])
             L[~hit.valid] = ctx.lights.le_env(d[~hit.valid])[0]
-            total += float(_finite_positive(L @ LUMINANCE).sum())
-    return total / (n_pix * side * side)
+            y = _finite_positive(L @ LUMINANCE)
+            total += float(y.sum())
+            if j % 2 == 0:
+                held[p0] = y
+            else:
+                sq += float(np.sum((held.pop(p0) - y) ** 2))
+    n_cells = side * side
+    n = n_pix * n_cells
+    return total / n, sq * (n_cells / (2 * (n_cells // 2))) / (n * n)
 
 
 def _finite_positive(x: np.ndarray) -> np.ndarray:
@@ -251,6 +264,7 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
     b_sum = np.array([est[bucket == d].sum() for d in range(M + 1)])
     b_n = np.bincount(bucket, minlength=M + 1).astype(np.float64)
     direct = float(sum(p.direct for p in parts))
+    direct_var = float(sum(getattr(p, "direct_var", 0.0) for p in parts))
     b_d = per_length_b(b_sum, b_n, direct)
     b = normalization_b(direct, b_sum, b_n)
     first = 0
@@ -258,7 +272,7 @@ def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
         first = min_edges(s, scene)
         b_d[:first] = 0.0
         b = float(b_d.sum())
-    b_se = normalization_se(est, bucket, M, first)
+    b_se = normalization_se(est, bucket, M, first, direct_var if first <= 1 else 0.0)
     start, gain = chain_starts(s, w, b_d, b, M, scene)
     depth0 = _depth_of(s, start, M)
     chain_depth = depth0 if depth0 is not None else np.zeros(s.chains, np.int64)
@@ -393,12 +407,13 @@ def normalization_b(direct: float, b_sum: np.ndarray, b_n: np.ndarray) -> float:
     return float(direct + np.sum(b_sum[used] / b_n[used]))
 
 
-def normalization_se(est: np.ndarray, bucket: np.ndarray, M: int, first: int = 0) -> float:
-    """Standard error of b's Monte Carlo part: sqrt(sum over buckets d >= first of
-    var(est_d) / n_d), est (n,) float64 per-sample estimates, bucket (n,) their bucket.
-    The direct-emission grid is a fixed quadrature: it adds no sampling variance. The
-    film-position columns are stratified, so the i.i.d. formula errs on the high side."""
-    var = 0.0
+def normalization_se(est: np.ndarray, bucket: np.ndarray, M: int, first: int = 0,
+                     direct_var: float = 0.0) -> float:  # fmt: skip
+    """Standard error of b: sqrt(direct_var + sum over buckets d >= first of
+    var(est_d) / n_d), est (n,) float64 per-sample estimates, bucket (n,) their bucket,
+    direct_var the variance of the directly-seen-emitter estimate. The film-position
+    columns are stratified, so the i.i.d. formula errs on the high side."""
+    var = float(direct_var)
     for d in range(first, M + 1):
         e = est[bucket == d]
         if e.size > 1:

@@ -1,4 +1,4 @@
-// DOM building without innerHTML: data only ever becomes text nodes or attribute values.
+// DOM building without parsing HTML: data only ever becomes text nodes or attribute values.
 
 /** h("td", {class: "x", dataset: {id}, onclick}, "text", child, ...) */
 export function h(tag, props = {}, ...children) {

@@ -1,0 +1,124 @@
+"""Does a room full of open dashboards slow a render? Render time with 0 and N pages polling.
+
+    python -m tests.browser.poll_load [--pages 50] [--rounds 3] [--interval 2]
+
+Starts a real ``mltfarm farm up`` (2 worker slots), then renders the same small mmlt job
+``rounds`` times without pollers and ``rounds`` times with ``pages`` simulated job pages,
+interleaved (0, N, 0, N, ...) so that drifts in the machine's load hit both alike. A
+simulated page polls what the job view polls, at its interval, with If-None-Match: the job,
+its tasks, its history and its preview. The pollers run on this machine, so their own CPU
+time (reported) competes with the render too; real browsers would sit elsewhere.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+from .farm import TOKEN, FarmUp
+
+JOB = {"scene": "cornell", "integrator": "mmlt", "width": 128, "height": 96, "mpp": 32,
+       "chains": 8192, "bootstrap": 20000}  # fmt: skip
+
+
+async def page(api: str, job_id: str, interval: float, stop: asyncio.Event, stats: dict) -> None:
+    base = f"/v1/jobs/{job_id}"
+    paths = [base, f"{base}/tasks", f"{base}/history", f"{base}/preview.png"]
+    etags: dict[str, str] = {}
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    async with httpx.AsyncClient(base_url=api, timeout=30) as c:
+        await asyncio.sleep(interval * (hash(id(etags)) % 1000) / 1000)  # spread the phases
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            for p in paths:
+                h = {**auth, **({"If-None-Match": etags[p]} if p in etags else {})}
+                try:
+                    r = await c.get(p, headers=h)
+                except httpx.HTTPError as e:  # counted: a page would show it as an error
+                    stats["failed"] = stats.get("failed", 0) + 1
+                    print(f"poll failed: {type(e).__name__}: {e}", file=sys.stderr)
+                    continue
+                stats[r.status_code] = stats.get(r.status_code, 0) + 1
+                if "etag" in r.headers:
+                    etags[p] = r.headers["etag"]
+            stats["latency"].append(time.perf_counter() - t0)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), interval)
+
+
+def pollers(api: str, job_id: str, n: int, interval: float, stats: dict):
+    stop = asyncio.Event()
+    loop = asyncio.new_event_loop()
+
+    async def main():
+        await asyncio.gather(*(page(api, job_id, interval, stop, stats) for _ in range(n)))
+
+    th = threading.Thread(target=lambda: loop.run_until_complete(main()), daemon=True)
+    th.start()
+    return lambda: (loop.call_soon_threadsafe(stop.set), th.join(60))
+
+
+def render(farm: FarmUp, pages: int, interval: float) -> dict:
+    job = farm.submit(**JOB)
+    stats: dict = {"latency": []}
+    cpu0 = time.process_time()
+    stop = pollers(farm.api, job["id"], pages, interval, stats) if pages else None
+    j = farm.wait_job(job["id"], {"done", "failed", "canceled"}, timeout=900)
+    if stop:
+        stop()
+    assert j["state"] == "done", j
+    return {
+        "pages": pages,
+        "render_s": j["finished_at"] - j["started_at"],
+        "wall_s": j["finished_at"] - j["created_at"],
+        "requests": sum(v for k, v in stats.items() if isinstance(k, int)),
+        "not_modified": stats.get(304, 0),
+        "errors": stats.get("failed", 0)
+        + sum(v for k, v in stats.items() if isinstance(k, int) and k >= 500),
+        "poll_latency_ms": 1e3 * statistics.median(stats["latency"]) if stats["latency"] else 0,
+        "client_cpu_s": time.process_time() - cpu0,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pages", type=int, default=50)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--interval", type=float, default=2.0, help="the page's poll interval (s)")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="mltfarm-load-") as tmp:
+        farm = FarmUp(Path(tmp), MLTFARM_PREVIEW_INTERVAL_SECONDS="2").start()
+        try:
+            render(farm, 0, args.interval)  # warm-up: numba caches, scene pickles
+            rows = []
+            for _ in range(args.rounds):
+                for n in (0, args.pages):
+                    r = render(farm, n, args.interval)
+                    rows.append(r)
+                    print(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                                   for k, v in r.items()), flush=True)  # fmt: skip
+        finally:
+            farm.stop()
+    t0 = [r["render_s"] for r in rows if r["pages"] == 0]
+    tn = [r["render_s"] for r in rows if r["pages"] == args.pages]
+    for n, ts in ((0, t0), (args.pages, tn)):
+        runs = ", ".join(f"{t:.2f}" for t in ts)
+        print(f"render time, {n} pages: {statistics.mean(ts):.2f} s (runs {runs})")
+    ratio = statistics.mean(tn) / statistics.mean(t0)
+    print(f"ratio {args.pages}/0: {ratio:.3f}; cores {os.cpu_count()}; "
+          f"load {os.getloadavg()[0]:.1f}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
