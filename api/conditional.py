@@ -3,23 +3,27 @@
 Dashboards poll. A poll whose answer has not changed gets ``304 Not Modified`` with no
 body, so a page left open costs a request, not a download and a re-render.
 
-The ETags are weak (``W/"..."``): they identify the *state* of a resource and leave out
-fields derived from the clock alone (a job's ``eta_seconds``), which change on every call
-without anything having happened. A client that gets a 304 keeps its copy and counts the
-ETA down itself.
+The ETags are weak (``W/"..."``): they identify the *state* of a resource. A job's ETag
+comes from its state-store record, so a poll that matches costs one read and no
+serialization, and fields derived from the clock alone (``eta_seconds``,
+``stats.work_per_second``) do not change it. A client that gets a 304 keeps its copy and
+counts the ETA down itself.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from fastapi import Request, Response
 from pydantic import BaseModel
+
+import mltfarm
 
 NO_CACHE = "no-cache"  # the browser may store it but must revalidate every time
 
@@ -53,10 +57,28 @@ def conditional_json(request: Request, body: bytes, state: bytes | None = None) 
     )
 
 
-def json_response(request: Request, model: BaseModel, exclude: Any = None) -> Response:
-    """The model as JSON, or a 304 when its state (without ``exclude``) is unchanged."""
-    state = model.model_dump_json(exclude=exclude).encode() if exclude else None
-    return conditional_json(request, model.model_dump_json().encode(), state)
+def lazy_json(request: Request, etag: str, body: Callable[[], bytes]) -> Response:
+    """A 304 when ``etag`` matches, else ``body()`` (so a match costs no serialization)."""
+    if matches(request, etag):
+        return not_modified(etag)
+    return Response(
+        body(), media_type="application/json", headers={"ETag": etag, "Cache-Control": NO_CACHE}
+    )
+
+
+def records_etag(records: Iterable[dict[str, str]]) -> str:
+    """The ETag of a view computed from state-store records alone (with the API version,
+    since a new version may present the same records differently)."""
+    h = hashlib.blake2b(mltfarm.__version__.encode(), digest_size=12)
+    for r in records:
+        h.update(json.dumps(r, sort_keys=True).encode())
+        h.update(b"\0")
+    return 'W/"' + h.hexdigest() + '"'
+
+
+def json_response(request: Request, model: BaseModel) -> Response:
+    """The model as JSON, or a 304 when it is unchanged."""
+    return conditional_json(request, model.model_dump_json().encode())
 
 
 class SnapshotCache:

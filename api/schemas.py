@@ -115,10 +115,6 @@ def _ratio(a: float, b: float) -> float | None:
     return a / b if b > 0 and math.isfinite(a / b) else None
 
 
-# Fields computed from the clock alone: they are left out of ETags (see api.conditional).
-CLOCK_FIELDS: dict[str, Any] = {"progress": {"eta_seconds"}, "stats": {"work_per_second"}}
-
-
 class JobPublic(BaseModel):
     model_config = ConfigDict(json_schema_extra={"description": "A job and its progress."})
 
@@ -181,9 +177,6 @@ class JobPublic(BaseModel):
 class JobList(BaseModel):
     jobs: list[JobPublic]
     count: int
-
-
-JOB_LIST_CLOCK_FIELDS = {"jobs": {"__all__": CLOCK_FIELDS}}
 
 
 class TaskPublic(BaseModel):

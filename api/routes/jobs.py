@@ -17,12 +17,10 @@ from mltfarm.services.jobs import TERMINAL, JobState
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
-from ..conditional import NO_CACHE, json_response, matches, not_modified, weak_etag
+from ..conditional import NO_CACHE, lazy_json, matches, not_modified, records_etag, weak_etag
 from ..deps import BackendDep, SettingsDep, StorageDep, get_kernel, require_token
 from ..intake import InputError, Intake, validation_message
 from ..schemas import (
-    CLOCK_FIELDS,
-    JOB_LIST_CLOCK_FIELDS,
     Error,
     JobCreate,
     JobList,
@@ -184,9 +182,14 @@ def list_jobs(
     jobs = backend.list_jobs(limit=limit if state is None else 10_000, offset=offset)
     if state is not None:
         jobs = [j for j in jobs if j.state == state][:limit]
-    now = time.time()
-    out = JobList(jobs=[JobPublic.from_job(j, now) for j in jobs], count=len(jobs))
-    return json_response(request, out, exclude=JOB_LIST_CLOCK_FIELDS)
+
+    def body() -> bytes:
+        now = time.time()
+        out = JobList(jobs=[JobPublic.from_job(j, now) for j in jobs], count=len(jobs))
+        return out.model_dump_json().encode()
+
+    # a job's public view is a function of its record (and the clock, for the ETA alone)
+    return lazy_json(request, records_etag(j.to_fields() for j in jobs), body)
 
 
 @router.get(
@@ -197,7 +200,12 @@ def list_jobs(
     description="Answers 304 to an If-None-Match with the current (weak) ETag.",
 )
 def get_job(request: Request, job_id: JobId, backend: BackendDep) -> Response:
-    return json_response(request, JobPublic.from_job(_get(backend, job_id)), CLOCK_FIELDS)
+    job = _get(backend, job_id)
+    return lazy_json(
+        request,
+        records_etag([job.to_fields()]),
+        lambda: JobPublic.from_job(job).model_dump_json().encode(),
+    )
 
 
 def _file(storage, rel: str, media: str, name: str) -> FileResponse:

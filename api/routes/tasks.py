@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from mltfarm.services.jobs import Job, JobState
+from pydantic import BaseModel
 
-from ..conditional import SnapshotCache, json_response
+from ..conditional import SnapshotCache, json_response, lazy_json, weak_etag
 from ..deps import BackendDep, StorageDep, require_token
 from ..schemas import (
     ProgressHistory,
@@ -30,6 +32,7 @@ router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(requi
 TASKS_TTL = 1.0
 KINDS = {"b": "bootstrap", "n": "normalize", "u": "unit"}
 _tasks = SnapshotCache(TASKS_TTL, size=32)
+_bodies = SnapshotCache(TASKS_TTL, size=128)
 _metadata = SnapshotCache(math.inf, size=256)  # a finished job's EXR never changes
 
 
@@ -69,13 +72,26 @@ def task_public(tid: str, rec: dict[str, str]) -> TaskPublic:
     )
 
 
+def _key(job: Job) -> tuple:
+    # the job's counters: a change the API can see refreshes the snapshot at once
+    return (job.id, job.state, job.bootstrap_done, job.units_done, job.running, job.norm)
+
+
 def read_tasks(backend, job: Job) -> list[TaskPublic]:
     def compute() -> list[TaskPublic]:
         return [task_public(t, backend.task_info(job.id, t)) for t in task_ids(job)]
 
-    # the key includes the job's counters: a change the API can see refreshes at once
-    key = (job.id, job.state, job.bootstrap_done, job.units_done, job.running, job.norm)
-    return _tasks.get(key, compute)
+    return _tasks.get(_key(job), compute)
+
+
+def cached_json(key: tuple, make: Callable[[], BaseModel]) -> tuple[bytes, str]:
+    """(body, ETag) of a view of the tasks snapshot, serialized once per snapshot."""
+
+    def compute() -> tuple[bytes, str]:
+        body = make().model_dump_json().encode()
+        return body, weak_etag(body)
+
+    return _bodies.get(key, compute)
 
 
 @router.get(
@@ -96,12 +112,18 @@ async def list_tasks(
 ) -> Response:
     job = await run_in_threadpool(_get, backend, job_id)
     tasks = await run_in_threadpool(read_tasks, backend, job)
-    by_state: dict[str, int] = {}
-    for t in tasks:
-        by_state[t.state] = by_state.get(t.state, 0) + 1
-    sel = [t for t in tasks if state is None or t.state == state][offset : offset + limit]
-    out = TaskList(job_id=job.id, tasks=sel, count=len(sel), total=len(tasks), by_state=by_state)
-    return json_response(request, out)
+
+    def make() -> TaskList:
+        by_state: dict[str, int] = {}
+        for t in tasks:
+            by_state[t.state] = by_state.get(t.state, 0) + 1
+        sel = [t for t in tasks if state is None or t.state == state][offset : offset + limit]
+        return TaskList(
+            job_id=job.id, tasks=sel, count=len(sel), total=len(tasks), by_state=by_state
+        )
+
+    body, etag = cached_json(("tasks", *_key(job), state, offset, limit), make)
+    return lazy_json(request, etag, lambda: body)
 
 
 def history(job: Job, tasks: list[TaskPublic]) -> ProgressHistory:
@@ -143,7 +165,8 @@ def history(job: Job, tasks: list[TaskPublic]) -> ProgressHistory:
 async def progress_history(request: Request, job_id: JobId, backend: BackendDep) -> Response:
     job = await run_in_threadpool(_get, backend, job_id)
     tasks = await run_in_threadpool(read_tasks, backend, job)
-    return json_response(request, history(job, tasks))
+    body, etag = cached_json(("history", *_key(job)), lambda: history(job, tasks))
+    return lazy_json(request, etag, lambda: body)
 
 
 def _jsonable(v: Any) -> Any:

@@ -16,6 +16,7 @@ import argparse
 import asyncio
 import contextlib
 import os
+import re
 import statistics
 import sys
 import tempfile
@@ -40,7 +41,10 @@ async def page(api: str, job_id: str, interval: float, stop: asyncio.Event, stat
         await asyncio.sleep(interval * (hash(id(etags)) % 1000) / 1000)  # spread the phases
         while not stop.is_set():
             t0 = time.perf_counter()
+            job_changed = True
             for p in paths:
+                if p in paths[1:3] and not job_changed:
+                    continue  # like the page: tasks and history only after the job changed
                 h = {**auth, **({"If-None-Match": etags[p]} if p in etags else {})}
                 try:
                     r = await c.get(p, headers=h)
@@ -49,6 +53,8 @@ async def page(api: str, job_id: str, interval: float, stop: asyncio.Event, stat
                     print(f"poll failed: {type(e).__name__}: {e}", file=sys.stderr)
                     continue
                 stats[r.status_code] = stats.get(r.status_code, 0) + 1
+                if p == base:
+                    job_changed = r.status_code == 200
                 if "etag" in r.headers:
                     etags[p] = r.headers["etag"]
             stats["latency"].append(time.perf_counter() - t0)
@@ -68,14 +74,49 @@ def pollers(api: str, job_id: str, n: int, interval: float, stats: dict):
     return lambda: (loop.call_soon_threadsafe(stop.set), th.join(60))
 
 
+def farm_cpu(root: int) -> dict[str, float]:
+    """CPU seconds so far of the farm's processes (descendants of ``root``), by component:
+    api, scheduler, merger, worker (the agents and their slot processes), redis."""
+    tick = os.sysconf("SC_CLK_TCK")
+    procs: dict[int, tuple[int, float, str]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        f = stat[stat.rindex(")") + 2 :].split()
+        procs[int(d.name)] = (int(f[1]), (int(f[11]) + int(f[12])) / tick, cmd)
+    out: dict[str, float] = {}
+
+    def walk(pid: int, comp: str) -> None:
+        for child, (ppid, cpu, cmd) in procs.items():
+            if ppid != pid:
+                continue
+            name = comp
+            if not name:
+                m = re.search(r"mltfarm\.cli (api|scheduler|merger|worker)\b", cmd)
+                name = m.group(1) if m else ("redis" if "redis-server" in cmd else "other")
+            out[name] = out.get(name, 0.0) + cpu
+            walk(child, name)
+
+    walk(root, "")
+    return out
+
+
 def render(farm: FarmUp, pages: int, interval: float) -> dict:
+    assert farm.proc is not None
     job = farm.submit(**JOB)
     stats: dict = {"latency": []}
     cpu0 = time.process_time()
+    farm0 = farm_cpu(farm.proc.pid)
     stop = pollers(farm.api, job["id"], pages, interval, stats) if pages else None
     j = farm.wait_job(job["id"], {"done", "failed", "canceled"}, timeout=900)
     if stop:
         stop()
+    farm1 = farm_cpu(farm.proc.pid)
     assert j["state"] == "done", j
     return {
         "pages": pages,
@@ -87,6 +128,8 @@ def render(farm: FarmUp, pages: int, interval: float) -> dict:
         + sum(v for k, v in stats.items() if isinstance(k, int) and k >= 500),
         "poll_latency_ms": 1e3 * statistics.median(stats["latency"]) if stats["latency"] else 0,
         "client_cpu_s": time.process_time() - cpu0,
+        "api_cpu_s": farm1.get("api", 0.0) - farm0.get("api", 0.0),
+        "worker_cpu_s": farm1.get("worker", 0.0) - farm0.get("worker", 0.0),
     }
 
 
@@ -114,6 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     for n, ts in ((0, t0), (args.pages, tn)):
         runs = ", ".join(f"{t:.2f}" for t in ts)
         print(f"render time, {n} pages: {statistics.mean(ts):.2f} s (runs {runs})")
+    for n in (0, args.pages):
+        api = [r["api_cpu_s"] / r["render_s"] for r in rows if r["pages"] == n]
+        print(f"API CPU with {n} pages: {statistics.mean(api):.3f} cores during the render")
     ratio = statistics.mean(tn) / statistics.mean(t0)
     print(f"ratio {args.pages}/0: {ratio:.3f}; cores {os.cpu_count()}; "
           f"load {os.getloadavg()[0]:.1f}")  # fmt: skip

@@ -221,7 +221,9 @@ export function mount(root, { id }) {
       }
       const active = !TERMINAL.has(job.state);
       if (active || !finalFetched) {
-        await Promise.all([loadDetails(), loadPreview()]);
+        // Tasks change only with the job record (claims, results, failures): ask for them
+        // when it changed. The preview is written on its own clock: ask every time (304s).
+        await Promise.all([r.changed || !finalFetched ? loadDetails() : null, loadPreview()]);
         if (!active) finalFetched = true;
         if (job.state === "done") await loadMetadata();
       }
