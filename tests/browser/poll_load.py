@@ -33,30 +33,41 @@ JOB = {"scene": "cornell", "integrator": "mmlt", "width": 128, "height": 96, "mp
 
 
 async def page(api: str, job_id: str, interval: float, stop: asyncio.Event, stats: dict) -> None:
+    """What the job view asks for each tick: the job; its tasks and history when the job
+    changed; the preview when units_done moved past the preview it holds."""
     base = f"/v1/jobs/{job_id}"
-    paths = [base, f"{base}/tasks", f"{base}/history", f"{base}/preview.png"]
     etags: dict[str, str] = {}
     auth = {"Authorization": f"Bearer {TOKEN}"}
+    preview_units = -1
     async with httpx.AsyncClient(base_url=api, timeout=30) as c:
+
+        async def get(p: str) -> httpx.Response | None:
+            h = {**auth, **({"If-None-Match": etags[p]} if p in etags else {})}
+            try:
+                r = await c.get(p, headers=h)
+            except httpx.HTTPError as e:  # counted: a page would show it as an error
+                stats["failed"] = stats.get("failed", 0) + 1
+                print(f"poll failed: {type(e).__name__}: {e}", file=sys.stderr)
+                return None
+            stats[r.status_code] = stats.get(r.status_code, 0) + 1
+            if "etag" in r.headers:
+                etags[p] = r.headers["etag"]
+            return r
+
         await asyncio.sleep(interval * (hash(id(etags)) % 1000) / 1000)  # spread the phases
+        job: dict = {}
         while not stop.is_set():
             t0 = time.perf_counter()
-            job_changed = True
-            for p in paths:
-                if p in paths[1:3] and not job_changed:
-                    continue  # like the page: tasks and history only after the job changed
-                h = {**auth, **({"If-None-Match": etags[p]} if p in etags else {})}
-                try:
-                    r = await c.get(p, headers=h)
-                except httpx.HTTPError as e:  # counted: a page would show it as an error
-                    stats["failed"] = stats.get("failed", 0) + 1
-                    print(f"poll failed: {type(e).__name__}: {e}", file=sys.stderr)
-                    continue
-                stats[r.status_code] = stats.get(r.status_code, 0) + 1
-                if p == base:
-                    job_changed = r.status_code == 200
-                if "etag" in r.headers:
-                    etags[p] = r.headers["etag"]
+            r = await get(base)
+            if r is not None and r.status_code == 200:
+                job = r.json()
+                await get(f"{base}/tasks")
+                await get(f"{base}/history")
+            if job and job["progress"]["units_done"] > preview_units:
+                units = job["progress"]["units_done"]
+                r = await get(f"{base}/preview.png")
+                if r is not None and r.status_code == 200:
+                    preview_units = units
             stats["latency"].append(time.perf_counter() - t0)
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), interval)

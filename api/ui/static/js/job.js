@@ -182,10 +182,21 @@ export function mount(root, { id }) {
     );
   }
 
+  // The merger writes a new preview after it merges results, so a new one can only exist
+  // once units_done has moved past the preview we hold (or the job is done: the final image).
+  let previewUnits = -1;
+  let finalPreview = false;
+  const wantPreview = () => (job.state === "done" ? !finalPreview : job.progress.units_done > previewUnits);
+
   async function loadPreview() {
+    if (!wantPreview()) return;
+    const units = job.progress.units_done;
+    const done = job.state === "done";
     try {
       const r = await get(`${base}/preview.png`, { as: "blob" });
+      if (done) finalPreview = true; // 200 or 304: what we hold is the final image
       if (!r.changed) return;
+      previewUnits = units;
       const what = job.state === "done" ? "final image" : `${job.progress.units_done} of ${job.progress.units_total} units`;
       await preview.show(r.data, r.etag, `${what}, ${new Date().toLocaleTimeString("en-GB")}`);
     } catch (e) {
