@@ -85,7 +85,11 @@ new Poller(async () => {
     const r = await fetch("/healthz", { cache: "no-store" });
     const b = await r.json();
     ok = b.status === "ok";
-    text = ok ? "farm ok" : `degraded: ${Object.entries(b).filter(([, v]) => v === false).map(([k]) => k).join(", ") || b.status}`;
+    const why = [
+      ...Object.entries(b).filter(([, v]) => v === false).map(([k]) => `${k} down`),
+      ...(Array.isArray(b.crash_looping) ? b.crash_looping.map((c) => `${c} crash-looping`) : []),
+    ];
+    text = ok ? "farm ok" : `degraded: ${why.join(", ") || b.status}`;
   } catch {
     /* unreachable */
   }

@@ -15,8 +15,47 @@ export function mount(root) {
     body,
   );
   const empty = h("p", { class: "empty", hidden: true }, "No worker has reported in the last day. Start one with ", h("code", {}, "mltfarm worker --redis URL"), ".");
-  fill(root, h("div", { class: "toolbar" }, h("h1", {}, "Workers"), count), error, table, empty);
+  // Farm components (GET /v1/components, where the API has it: supervised processes of
+  // `farm up` and the services' heartbeats). An API without it answers 404: not shown.
+  const compBody = h("tbody");
+  const components = h(
+    "section",
+    { class: "components", id: "components", hidden: true },
+    h("h2", {}, "Farm components"),
+    h("table", { class: "grid", id: "components-table" }, h("thead", {}, h("tr", {}, ["Component", "Host", "State", "PID", "Restarts", "Last exit", "Updated"].map((c) => h("th", {}, c)))), compBody),
+  );
+  fill(root, h("div", { class: "toolbar" }, h("h1", {}, "Workers"), count), error, table, empty, components);
   let workers = [];
+  let haveComponents = true;
+
+  async function loadComponents() {
+    if (!haveComponents) return;
+    try {
+      const r = await get("/v1/components");
+      if (!r.changed) return;
+      const rows = (r.data || []).map((c) => {
+        const name = [c.supervisor || c.instance, c.name].filter(Boolean).join(" / ");
+        const exit = c.last_exit === null || c.last_exit === undefined ? "–" : `${c.last_exit}${c.last_exit_at ? ` at ${clock(c.last_exit_at)}` : ""}`;
+        const restarts = c.restarts_last_window ? `${c.restarts} (${c.restarts_last_window} recently)` : String(c.restarts ?? 0);
+        return h(
+          "tr",
+          { dataset: { id: name, state: c.state }, class: ["lost", "crash-looping"].includes(c.state) ? "lost" : "" },
+          h("td", { class: "mono" }, name),
+          h("td", {}, c.host || "–"),
+          h("td", {}, badge(c.state)),
+          h("td", { class: "num" }, c.pid ?? "–"),
+          h("td", { class: "num" }, restarts),
+          h("td", { class: "num" }, exit),
+          h("td", { class: "num" }, clock(c.updated_at)),
+        );
+      });
+      fill(compBody, rows);
+      components.hidden = rows.length === 0;
+    } catch (e) {
+      if (e instanceof ApiError && e.status === 404) haveComponents = false;
+      else throw e;
+    }
+  }
 
   function current(w) {
     if (!w.current_tasks.length) return "–";
@@ -49,6 +88,7 @@ export function mount(root) {
 
   const poller = new Poller(async () => {
     try {
+      await loadComponents();
       const r = await get("/v1/workers");
       error.textContent = "";
       if (!r.changed) return;
