@@ -268,3 +268,29 @@ def test_a_sigkilled_worker_shows_as_lost(new_page, farm, tmp_path):
     assert "1 lost" in page.inner_text("#worker-count")
     assert mine()["state"] == "lost"
     screenshot(page, "workers", tmp_path)
+
+
+def test_farm_components_show_where_the_api_reports_them(new_page, farm):
+    """GET /v1/components (supervised processes, issue 15) is shown when the API has it;
+    here the page gets an answer in that shape from the test, and a degraded /healthz."""
+    comps = [
+        {"name": "worker", "supervisor": "farm-up-1", "instance": None, "host": "h1",
+         "state": "crash-looping", "pid": 4242, "restarts": 7, "restarts_last_window": 5,
+         "window_seconds": 60, "last_exit": -9, "last_exit_at": time.time() - 3,
+         "updated_at": time.time()},
+        {"name": "merger", "supervisor": "farm-up-1", "instance": None, "host": "h1",
+         "state": "running", "pid": 4243, "restarts": 0, "restarts_last_window": 0,
+         "window_seconds": 60, "last_exit": None, "last_exit_at": None,
+         "updated_at": time.time()},
+    ]  # fmt: skip
+    page = new_page()
+    page.route("**/v1/components", lambda r: r.fulfill(json=comps))
+    health = {"status": "degraded", "redis": True, "crash_looping": ["farm-up-1/worker"]}
+    page.route("**/healthz", lambda r: r.fulfill(json=health))
+    page.goto(farm.api + "/ui/#/workers")
+    row = page.locator("#components-table tr[data-id='farm-up-1 / worker']")
+    row.wait_for()
+    assert row.get_attribute("data-state") == "crash-looping"
+    assert "7 (5 recently)" in row.inner_text() and "-9" in row.inner_text()
+    page.locator("#health", has_text="crash-looping").wait_for()
+    assert "farm-up-1/worker crash-looping" in page.inner_text("#health")

@@ -1,5 +1,5 @@
 // The job view: live preview, progress, MLT statistics, settings, EXR metadata, tasks.
-import { ApiError, download, get, post, forget, serverNow } from "./api.js";
+import { ApiError, download, forget, get, post, serverNow } from "./api.js";
 import { progressChart } from "./chart.js";
 import { confirmAction } from "./dialogs.js";
 import { badge, clock, duration, facts, fill, h, number, percent, progressBar } from "./dom.js";

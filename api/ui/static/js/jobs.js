@@ -1,10 +1,9 @@
 // The jobs view: every job newest first, filter by state, cancel from the row.
-import { ApiError, get, post, forget } from "./api.js";
+import { ApiError, forget, get, post, serverNow } from "./api.js";
 import { confirmAction } from "./dialogs.js";
 import { badge, clock, fill, h, progressBar } from "./dom.js";
 import { TERMINAL, elapsedText, etaText, fraction, jobHref, unitsText, workText } from "./jobinfo.js";
 import { Poller } from "./poll.js";
-import { serverNow } from "./api.js";
 
 const STATES = ["queued", "bootstrapping", "rendering", "merging", "done", "failed", "canceled"];
 
