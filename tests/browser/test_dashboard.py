@@ -276,7 +276,7 @@ def test_farm_components_show_where_the_api_reports_them(new_page, farm):
     comps = [
         {"name": "worker", "supervisor": "farm-up-1", "instance": None, "host": "h1",
          "state": "crash-looping", "pid": 4242, "restarts": 7, "restarts_last_window": 5,
-         "window_seconds": 60, "last_exit": -9, "last_exit_at": time.time() - 3,
+         "window_seconds": 60, "last_exit": "killed by SIGKILL", "last_exit_at": time.time() - 3,
          "updated_at": time.time()},
         {"name": "merger", "supervisor": "farm-up-1", "instance": None, "host": "h1",
          "state": "running", "pid": 4243, "restarts": 0, "restarts_last_window": 0,
@@ -291,6 +291,6 @@ def test_farm_components_show_where_the_api_reports_them(new_page, farm):
     row = page.locator("#components-table tr[data-id='farm-up-1 / worker']")
     row.wait_for()
     assert row.get_attribute("data-state") == "crash-looping"
-    assert "7 (5 recently)" in row.inner_text() and "-9" in row.inner_text()
+    assert "7 (5 recently)" in row.inner_text() and "killed by SIGKILL" in row.inner_text()
     page.locator("#health", has_text="crash-looping").wait_for()
     assert "farm-up-1/worker crash-looping" in page.inner_text("#health")
