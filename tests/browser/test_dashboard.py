@@ -119,6 +119,9 @@ def test_submit_watch_the_preview_and_download_the_exr(new_page, farm, tmp_path)
         page.eval_on_selector_all("#tasks-table .worker", "c => c.map(x => x.textContent !== '–')")
     )
     assert int(page.get_attribute("#progress-chart", "data-points")) >= tasks["total"]
+    m = job["merge"]  # the merger's own counts (issue 15), shown as they are
+    want = f"{m['units_folded']} units, {m['folded_twice']} twice, {m['lost']} lost"
+    assert page.inner_text("#merge-counts") == want and m["folded_twice"] == m["lost"] == 0
     meta = page.inner_text("#metadata-table")
     assert "mltfarm:integrator" in meta and "mmlt" in meta
 

@@ -80,6 +80,10 @@ export function mount(root, { id }) {
       ["Started", clock(job.started_at)],
       ["Finished", clock(job.finished_at)],
     ];
+    if (job.merge) {
+      const m = job.merge;
+      pairs.push(["Merged", h("span", { id: "merge-counts" }, `${m.units_folded} units, ${m.folded_twice} twice, ${m.lost} lost`)]);
+    }
     if (job.error) pairs.push(["Error", h("span", { class: "error" }, job.error)]);
     fill(summary, h("h2", {}, "Status"), facts(pairs));
   }
