@@ -15,9 +15,13 @@ import pytest
 from mltfarm.services.render.scene.compile import SceneError, compile_scene
 from mltfarm.services.render.scene.loader import load_compiled
 from mltfarm.services.render.scene.meshes import load_mesh_file
-from mltfarm.services.render.scene.mitsuba_export import export_mitsuba_xml
+from mltfarm.services.render.scene.mitsuba_export import export_mitsuba_xml, write_ply
 from mltfarm.services.render.scene.mitsuba_parse import Context, Node, parse_transform
-from mltfarm.services.render.scene.mitsuba_xml import import_mitsuba_xml, load_mitsuba_xml
+from mltfarm.services.render.scene.mitsuba_xml import (
+    SUBDIVISIONS,
+    import_mitsuba_xml,
+    load_mitsuba_xml,
+)
 from mltfarm.services.render.scene.model import (
     MAX_DEPTH,
     Camera,
@@ -97,6 +101,7 @@ def test_full_scene_materials() -> None:
     assert m["shape4_bsdf"] == Diffuse(reflectance=(0.2, 0.3, 0.4))  # nested, unnamed
     assert m["quad_metal"] == RoughConductor(alpha=0.2)  # alpha_u == alpha_v
     assert m["default_diffuse"] == Diffuse()  # shapes without a BSDF
+    assert m["default_emitter_diffuse"] == Diffuse(reflectance=(0, 0, 0))  # lamps without one
 
 
 def test_full_scene_shapes() -> None:
@@ -120,7 +125,7 @@ def test_full_scene_shapes() -> None:
         s[3].to_world, [[0.5, 0, 0, 0], [0, 0.5, 0, 2], [0, 0, 0.5, 0], I4[3]]
     )
     assert s[3].emission == (10.0, 9.0, 8.0) and s[3].flip_normals
-    assert s[3].material == "default_diffuse"
+    assert s[3].material == "default_emitter_diffuse"  # Mitsuba: an emitter reflects nothing
     assert [(x.filename, x.material, x.face_normals) for x in s[4:]] == [
         ("meshes/tri.ply", "shape4_bsdf", False),
         ("meshes/quad.obj", "quad_metal", True),
@@ -258,6 +263,49 @@ def test_mitsuba_defaults(tmp_path: Path) -> None:
     assert d.max_depth == MAX_DEPTH
     assert any("has no <integrator>" in w for w in warnings)
     assert any("has no <film>" in w for w in warnings)
+
+
+def test_emitter_without_bsdf_reflects_nothing(tmp_path: Path) -> None:
+    """Mitsuba 3: diffuse 0.5 for a shape without a BSDF, 0 for an emitter without one."""
+    body = """<shape type="rectangle"/>
+<shape type="rectangle"><emitter type="area"/></shape>
+<shape type="rectangle"><bsdf type="diffuse"/><emitter type="area"/></shape>"""
+    d, _ = load_body(tmp_path, body)
+    mats = [d.materials[s.material] for s in d.shapes]
+    assert mats == [Diffuse(), Diffuse(reflectance=(0, 0, 0)), Diffuse()]
+    taken = '<bsdf type="diffuse" id="default_emitter_diffuse"/>\n' + body
+    with pytest.raises(SceneError, match="reserved for the default"):
+        load_body(tmp_path, taken)
+
+
+@pytest.mark.parametrize(
+    ("shape", "turned"),
+    [
+        ('<shape type="sphere">{m}</shape>', True),
+        ('<shape type="ply"><string name="filename" value="bare.ply"/>{m}</shape>', True),
+        ('<shape type="obj"><string name="filename" value="meshes/quad.obj"/>{m}</shape>', True),
+        ('<shape type="ply"><string name="filename" value="meshes/tri.ply"/>{m}</shape>', False),
+        (
+            '<shape type="ply"><string name="filename" value="meshes/tri.ply"/>{m}'
+            '<boolean name="face_normals" value="true"/></shape>',
+            True,
+        ),
+        ('<shape type="rectangle">{m}</shape>', False),
+        ('<shape type="cube">{m}</shape>', False),
+        ('<shape type="disk">{m}</shape>', False),
+    ],
+)
+def test_mirroring_turns_shapes_like_mitsuba(tmp_path: Path, shape: str, turned: bool) -> None:
+    """A negative-determinant to_world turns meshes without normals and spheres inward
+    in Mitsuba 3 (measured; tests/test_mitsuba_defaults.py renders it): so do we."""
+    shutil.copytree(DATA / "meshes", tmp_path / "meshes")  # tri.ply has normals
+    v, f, _, _ = load_mesh_file(DATA / "meshes" / "tri.ply", face_normals=True)
+    write_ply(tmp_path / "bare.ply", v, f)
+    mirror = '<transform name="to_world"><scale x="-1"/></transform>'
+    for m, flips in (("", False), (mirror, turned)):
+        d, warnings = load_body(tmp_path, shape.format(m=m))
+        assert d.shapes[0].flip_normals == flips
+        assert any("mirroring to_world" in w for w in warnings) == flips
 
 
 def test_conductor_eta_without_k_uses_mitsuba_k_1(tmp_path: Path) -> None:
@@ -402,6 +450,8 @@ ERROR_CASES = [
      ["invalid values", "reflectance must lie in [0,1]"]),
     ('<bsdf type="dielectric" id="d">\n<string name="int_ior" value="glass"/>\n</bsdf>',
      "glass", ['unknown IOR "glass"', "bk7"]),
+    ('<shape type="sphere">\n<transform name="to_world"><scale x="1" y="2" z="1"/>'
+     "</transform></shape>", "scale", ["scales a sphere non-uniformly", "a mesh for an ellipsoid"]),
     ('<shape type="sphere">\n<boolean name="face_normals" value="true"/>\n</shape>',
      "face_normals", ["not a supported parameter", "center, flip_normals, radius, to_world"]),
     ('<shape type="cube"><transform name="to_world">\n<skew value="1"/>\n</transform></shape>',
@@ -657,7 +707,11 @@ def test_export_import_roundtrip(tmp_path: Path) -> None:
 
 
 def test_export_compiles_to_the_same_arrays(tmp_path: Path) -> None:
-    desc = _roundtrip_scene()
+    # Mitsuba's disk and sphere are analytic: the import tessellates them this finely
+    shapes = [s.model_copy(update={"subdivisions": SUBDIVISIONS[s.type]})
+              if s.type in SUBDIVISIONS and not s.face_normals else s
+              for s in _roundtrip_scene().shapes]  # fmt: skip
+    desc = _roundtrip_scene().model_copy(update={"shapes": shapes})
     export_mitsuba_xml(desc, tmp_path / "a.xml", DATA)
     a, b = compile_scene(desc, DATA), load_compiled(tmp_path / "a.xml")
     # per-triangle data: trimesh drops unreferenced vertices of the faceted sphere's PLY

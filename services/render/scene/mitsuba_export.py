@@ -4,8 +4,12 @@ Inline meshes become binary PLY files (float64, with normals/uvs when given) in 
 ``meshes/`` folder next to the XML; OBJ/PLY file shapes are copied there, other
 mesh formats converted to PLY. Importing the result with :mod:`.mitsuba_xml` gives
 the same description except that inline meshes become ``file`` shapes, faceted
-spheres (``face_normals``) become PLY meshes, and the scene name is the XML's stem.
-Mitsuba has no counterpart for ``subdivisions`` (its disk and sphere are analytic).
+spheres (``face_normals``) and ellipsoids (non-uniformly scaled spheres, which
+Mitsuba's sphere does not support) become PLY meshes, and the scene name is the
+XML's stem. Mitsuba has no counterpart for ``subdivisions`` (its disk and sphere are
+analytic; the import tessellates them finely). Mirroring transforms keep each
+shape's front side in Mitsuba too (``flip_normals`` compensates where Mitsuba 3
+would turn a mirrored shape inward; see :func:`.mitsuba_xml.turned_by_mirror`).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import numpy as np
 from . import shapes as prim
 from .compile import SceneError
 from .meshes import load_mesh_file
+from .mitsuba_xml import is_similarity, mesh_file_has_normals, mirrors, turned_by_mirror
 from .model import (
     Conductor,
     ConstantLight,
@@ -126,10 +131,10 @@ def _sensor(root: ET.Element, desc: SceneDescription) -> None:
 def _bsdf(mat: Material, name: str | None) -> ET.Element:
     attrs = {} if name is None else {"id": name}
     if not isinstance(mat, Dielectric) and mat.twosided:
-        outer = ET.Element("bsdf", type="twosided", **attrs)
+        outer = ET.Element("bsdf", {"type": "twosided", **attrs})
         outer.append(_bsdf(mat.model_copy(update={"twosided": False}), None))
         return outer
-    el = ET.Element("bsdf", type=mat.type, **attrs)
+    el = ET.Element("bsdf", {"type": mat.type, **attrs})
     if isinstance(mat, Diffuse):
         _rgb(el, "reflectance", mat.reflectance)
     elif isinstance(mat, Conductor | RoughConductor):
@@ -153,15 +158,17 @@ def _bsdf(mat: Material, name: str | None) -> ET.Element:
 def _shape(shape: Shape, index: int, meshes: _MeshWriter) -> ET.Element:
     kind = shape.type
     face_normals = shape.face_normals
-    if kind == "sphere" and face_normals:  # Mitsuba's sphere is always smooth
-        v, f, _, uv = prim.sphere(shape.subdivisions)
-        el = _ply_shape(meshes.write_mesh(index, v, f, None, uv))
+    m4 = np.array(shape.to_world, dtype=np.float64)
+    if kind == "sphere" and (face_normals or not is_similarity(m4)):
+        # Mitsuba's sphere is always smooth and round: write the tessellation
+        v, f, sn, uv = prim.sphere(shape.subdivisions)
+        el = _ply_shape(meshes.write_mesh(index, v, f, None if face_normals else sn, uv))
     elif kind == "mesh":
         v = np.array(shape.vertices, dtype=np.float64)
         f = np.array(shape.indices, dtype=np.int64)
         n = None if shape.normals is None else np.array(shape.normals, dtype=np.float64)
-        uv = None if shape.uvs is None else np.array(shape.uvs, dtype=np.float64)
-        el = _ply_shape(meshes.write_mesh(index, v, f, n, uv))
+        uvs = None if shape.uvs is None else np.array(shape.uvs, dtype=np.float64)
+        el = _ply_shape(meshes.write_mesh(index, v, f, n, uvs))
     elif kind == "file":
         assert shape.filename is not None
         rel = meshes.copy_file(index, shape.filename)
@@ -170,9 +177,17 @@ def _shape(shape: Shape, index: int, meshes: _MeshWriter) -> ET.Element:
     else:
         el = ET.Element("shape", type=kind)
         face_normals = face_normals and kind in ("rectangle", "cube")  # flat anyway
-    if face_normals and el.get("type") != "sphere":
+    mitsuba_kind = str(el.get("type"))
+    if face_normals and mitsuba_kind != "sphere":
         _bool(el, "face_normals", True)
-    if shape.flip_normals:
+    flip = shape.flip_normals
+    if mirrors(m4):  # Mitsuba may turn a mirrored shape inward; ours never does
+        filename = el.find("string[@name='filename']")
+        has_normals = filename is not None and mesh_file_has_normals(
+            meshes.out_dir / str(filename.get("value"))
+        )
+        flip ^= turned_by_mirror(mitsuba_kind, face_normals, has_normals)
+    if flip:
         _bool(el, "flip_normals", True)
     _matrix(el, "to_world", shape.to_world)
     ET.SubElement(el, "ref", id=shape.material)

@@ -33,6 +33,7 @@ TRANSFORM_OPS = ("translate", "rotate", "scale", "matrix", "lookat")
 _NUMBER_SPLIT = re.compile(r"[\s,]+")
 _PARAM = re.compile(r"\$([A-Za-z_][A-Za-z0-9_]*)")
 _M = TypeVar("_M", bound=BaseModel)
+Triple = tuple[float, float, float]  # outside Props, whose method float() shadows the type
 
 
 @dataclass(eq=False)
@@ -273,10 +274,10 @@ def _transform_op(ctx: Context, op: Node) -> np.ndarray:
         return rotation(axis, numbers(ctx, op, "angle", (1,))[0])
     if op.tag == "matrix":
         check_attributes(ctx, op, required=("value",))
-        v = numbers(ctx, op, "value", (16, 9))
-        if len(v) == 16:
-            return np.array(v, dtype=np.float64).reshape(4, 4)
-        m[:3, :3] = np.array(v).reshape(3, 3)
+        vals = numbers(ctx, op, "value", (16, 9))
+        if len(vals) == 16:
+            return np.array(vals, dtype=np.float64).reshape(4, 4)
+        m[:3, :3] = np.array(vals).reshape(3, 3)
         return m
     if op.tag == "lookat":
         check_attributes(ctx, op, required=("origin", "target"), optional=("up",))
@@ -398,7 +399,7 @@ class Props:
         node = self._get(name, ("string",))
         return default if node is None else self._value(node)
 
-    def rgb(self, name: str, default: tuple[float, float, float]) -> tuple[float, float, float]:
+    def rgb(self, name: str, default: Triple) -> Triple:
         node = self._get(name, ("rgb", "float", "integer"))
         if node is None:
             return default
@@ -406,7 +407,7 @@ class Props:
         v = numbers(self.ctx, node, "value", (1, 3) if node.tag == "rgb" else (1,))
         return (v[0], v[0], v[0]) if len(v) == 1 else (v[0], v[1], v[2])
 
-    def vec3(self, name: str, default: tuple[float, float, float]) -> tuple[float, float, float]:
+    def vec3(self, name: str, default: Triple) -> Triple:
         node = self._get(name, ("point", "vector"))
         if node is None:
             return default

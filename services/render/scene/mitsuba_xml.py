@@ -39,7 +39,14 @@ from .model import (
 SHAPE_TYPES = ("obj", "ply", "rectangle", "cube", "disk", "sphere")
 EMITTER_TYPES = ("point", "spot", "constant")
 SCENE_ELEMENTS = ("default", "bsdf", "shape", "emitter", "sensor", "integrator")
-DEFAULT_MATERIAL = "default_diffuse"  # Mitsuba gives shapes without a BSDF diffuse 0.5
+# Mitsuba 3 gives a shape without a BSDF a diffuse one of reflectance 0.5, or of
+# reflectance 0 if the shape is an emitter (a lamp reflects nothing).
+DEFAULT_MATERIAL = "default_diffuse"
+DEFAULT_EMITTER_MATERIAL = "default_emitter_diffuse"
+_DEFAULT_BSDFS = {
+    DEFAULT_MATERIAL: Diffuse(),
+    DEFAULT_EMITTER_MATERIAL: Diffuse(reflectance=(0.0, 0.0, 0.0)),
+}
 
 # Mitsuba accepts face_normals only on mesh shapes (the disk and sphere are analytic).
 _SHAPE_PARAMS = {
@@ -56,6 +63,10 @@ _EMITTER_PARAMS = {
     "constant": ("radiance", "sampling_weight"),
 }
 _ONE = (1.0, 1.0, 1.0)
+# Mitsuba's disk and sphere are analytic; ours are tessellated finely enough that the
+# area and radius errors stay below 2e-4 (shapes.py: disk 1e-4 of its area, sphere
+# 3e-4 of its radius). At 64 segments a point-lit sphere came out 0.19 % dark.
+SUBDIVISIONS = {"disk": 256, "sphere": 128}
 
 
 @dataclass
@@ -83,6 +94,45 @@ def load_mitsuba_xml(
 def import_mitsuba_xml(path: Path, params: dict[str, str] | None = None) -> MitsubaImport:
     """Like :func:`load_mitsuba_xml`, also returning the spp hint and shape lines."""
     return _Importer(Path(path), params).run()
+
+
+def is_similarity(m: np.ndarray) -> bool:
+    """Whether the linear part of a (4, 4) transform is a uniform scale times a rotation
+    or reflection (Mitsuba's test on the sphere: 1e-6 relative)."""
+    a = m[:3, :3]
+    g = a.T @ a
+    return bool(np.all(np.abs(g - np.eye(3) * np.trace(g) / 3) <= 1e-6 * np.trace(g)))
+
+
+def mirrors(m: np.ndarray) -> bool:
+    return bool(np.linalg.det(m[:3, :3]) < 0)
+
+
+def mesh_file_has_normals(path: Path) -> bool:
+    """Whether an OBJ or PLY file carries vertex normals."""
+    with open(path, "rb") as f:
+        if path.suffix.lower() == ".ply":
+            for line in f:
+                if line.strip() == b"end_header":
+                    return False
+                if line.startswith(b"property") and line.split()[-1] == b"nx":
+                    return True
+            return False
+        return any(line.startswith(b"vn ") for line in f)
+
+
+def turned_by_mirror(kind: str, face_normals: bool, has_normals: bool) -> bool:
+    """Whether a mirroring to_world turns a Mitsuba shape's front side inward.
+
+    Mitsuba 3 (3.9.1, measured) takes a mesh's front from its face normals, computed
+    from the transformed (mirrored) vertices, unless the file gives vertex normals
+    (which it transforms like normals, without turning); its sphere turns inside out;
+    its rectangle, disk and cube keep their side. Ours (compile.py) never turns.
+    ``kind`` is the Mitsuba shape type; ``has_normals``: the mesh file has normals.
+    """
+    if kind == "sphere":
+        return True
+    return kind in ("obj", "ply") and (face_normals or not has_normals)
 
 
 class _Importer:
@@ -139,8 +189,8 @@ class _Importer:
         if max_depth is None:
             ctx.warn(
                 root,
-                "has no <integrator>: Mitsuba's default path integrator has max_depth=-1"
-                f" (infinite), clamped to {MAX_DEPTH}",
+                "has no <integrator> (Mitsuba 3 refuses to render it): using a path"
+                f" integrator's default max_depth=-1 (infinite), clamped to {MAX_DEPTH}",
             )
             max_depth = MAX_DEPTH
         desc = build(
@@ -186,10 +236,19 @@ class _Importer:
             local = np.diag([radius, radius, radius, 1.0])
             local[:3, 3] = props.vec3("center", (0.0, 0.0, 0.0))
             m = m @ local
+            if not is_similarity(m):
+                raise ctx.error(
+                    props.where("to_world"),
+                    "scales a sphere non-uniformly, which Mitsuba 3 does not support (it"
+                    " warns and renders a sphere of the first axis' radius); use a uniform"
+                    " scale, or a mesh for an ellipsoid",
+                )
         if kind in ("obj", "ply"):
             fields["type"] = "file"
             fields["filename"] = self._mesh_filename(props, kind)
             props.bool("flip_tex_coords", True)  # UVs are unused (no textures)
+        if kind in SUBDIVISIONS:
+            fields["subdivisions"] = SUBDIVISIONS[kind]
         if "face_normals" in _SHAPE_PARAMS[kind]:
             fields["face_normals"] = props.bool("face_normals", False)
         bsdfs = [c for c in props.nested if c.tag in ("bsdf", "ref")]
@@ -198,14 +257,25 @@ class _Importer:
             raise ctx.error(bsdfs[1], "is a second BSDF of this shape (only one is allowed)")
         if len(emitters) > 1:
             raise ctx.error(emitters[1], "is a second emitter of this shape (only one is allowed)")
-        fields["material"] = self._shape_material(node, bsdfs[0] if bsdfs else None)
+        bsdf = bsdfs[0] if bsdfs else None
+        fields["material"] = self._shape_material(node, bsdf, emitter=bool(emitters))
         if emitters:
             fields["emission"] = self._area(emitters[0])
         flip = props.bool("flip_normals", False)
+        if mirrors(m) and turned_by_mirror(kind, bool(fields.get("face_normals")),
+                                           self._has_normals(fields)):  # fmt: skip
+            flip = not flip
+            ctx.warn(node, "has a mirroring to_world (negative determinant), which turns its"
+                     " front side inward in Mitsuba 3 (the normals come from the mirrored"
+                     " faces); mltfarm does the same")  # fmt: skip
         self.shapes.append(
             build(ctx, node, Shape, to_world=matrix4(m), flip_normals=flip, **fields)
         )
         self.shape_lines.append(node.line)
+
+    def _has_normals(self, fields: dict[str, object]) -> bool:
+        name = fields.get("filename")
+        return name is not None and mesh_file_has_normals(self.path.parent / str(name))
 
     def _mesh_filename(self, props: Props, kind: str) -> str:
         if not props.has("filename"):
@@ -224,16 +294,17 @@ class _Importer:
             )
         return filename
 
-    def _shape_material(self, shape: Node, bsdf: Node | None) -> str:
+    def _shape_material(self, shape: Node, bsdf: Node | None, emitter: bool) -> str:
         mats = self.bsdfs.materials
         if bsdf is None:
-            if mats.setdefault(DEFAULT_MATERIAL, Diffuse()) != Diffuse():
+            default = DEFAULT_EMITTER_MATERIAL if emitter else DEFAULT_MATERIAL
+            if mats.setdefault(default, _DEFAULT_BSDFS[default]) != _DEFAULT_BSDFS[default]:
                 raise self.ctx.error(
                     shape,
-                    f"has no BSDF, but the id '{DEFAULT_MATERIAL}' reserved for the default"
+                    f"has no BSDF, but the id '{default}' reserved for the default"
                     " diffuse BSDF is taken",
                 )
-            return DEFAULT_MATERIAL
+            return default
         if bsdf.tag == "ref":
             self.bsdfs.ref(bsdf)
             return bsdf.attrib["id"]
