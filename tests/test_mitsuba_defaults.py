@@ -211,3 +211,30 @@ def test_primitive_extent_matches_mitsuba(mi, tmp_path: Path, kind: str) -> None
     assert area == pytest.approx(shape.surface_area(), rel=rel)
     box = shape.bbox()
     np.testing.assert_allclose(scene.bounds, [list(box.min), list(box.max)], atol=1e-3)
+
+
+# -- camera clip planes: reproduced where they hide nothing, warned about where they do ---------
+
+
+@pytest.mark.mitsuba
+@pytest.mark.parametrize("near,clipped", [(0.3, False), (0.6, True)])
+def test_clip_warning_where_mitsuba_differs(mi, tmp_path: Path, near: float, clipped: bool) -> None:  # type: ignore[no-untyped-def]
+    """A dim lamp filling the view at depth 0.5 before the split scene: hidden by
+    Mitsuba's near clip plane at 0.6 (the images differ, and the import says so), not
+    at 0.3 (they agree)."""
+    from mitsuba_audit import Case, sensor
+    from mitsuba_cases import BACK, LEFT, RIGHT, area, split, tf
+
+    clip = f'<float name="fov" value="40"/><float name="near_clip" value="{near}"/>'
+    lamp = '<shape type="rectangle">' + tf('<translate z="2"/>') + area(0.2) + "</shape>"
+    case = Case(f"near_{near}", split(tf(LEFT), tf(BACK, RIGHT)) + f"\n{lamp}",
+                sensor=sensor(fov=clip))  # fmt: skip
+    a = run_case(mi, case, tmp_path, FAMILY)
+    warnings = import_mitsuba_xml(case.write(tmp_path)).warnings
+    print(f"\nnear_clip {near}: {a.summary()}")
+    assert a.decisive
+    assert (abs(a.rel) > TOL + a.t_crit * a.sigma) == clipped, a.summary()
+    assert [w for w in warnings if "near_clip=" in w] == (
+        ['near_0.6.xml:7: <shape type="rectangle"> comes within near_clip=0.6 of the camera'
+         " (depth): Mitsuba 3 hides that part from camera rays, mltfarm does not clip them,"
+         " so the images differ there"] if clipped else [])  # fmt: skip

@@ -80,9 +80,7 @@ def test_full_scene_camera_film_integrator() -> None:
     assert (d.film.width, d.film.height, d.max_depth) == (64, 48, 6)
     assert imp.sample_count == 16  # from $spp
     assert d.name == "full"
-    assert imp.warnings == [
-        'full.xml:14: <float name="near_clip"> is ignored: mltfarm does not clip camera rays'
-    ]
+    assert imp.warnings == []  # near_clip 0.01 hides nothing of this scene
 
 
 def test_full_scene_materials() -> None:
@@ -156,7 +154,7 @@ def test_full_scene_lights() -> None:
 def test_full_scene_compiles_with_meshes() -> None:
     compiled = load_compiled(FULL)
     assert compiled.width == 64 and compiled.n_triangles > 100
-    assert any("near_clip" in w for w in compiled.warnings)
+    assert compiled.warnings == import_mitsuba_xml(FULL).warnings == []
 
 
 # -- transforms -------------------------------------------------------------------------
@@ -306,6 +304,54 @@ def test_mirroring_turns_shapes_like_mitsuba(tmp_path: Path, shape: str, turned:
         d, warnings = load_body(tmp_path, shape.format(m=m))
         assert d.shapes[0].flip_normals == flips
         assert any("mirroring to_world" in w for w in warnings) == flips
+
+
+_CLIP_SENSOR = (
+    '<sensor type="perspective"><float name="fov" value="40"/>{clip}'
+    '<transform name="to_world"><lookat origin="0, 0, 2.5" target="0, 0, 0" up="0, 1, 0"/>'
+    '</transform><film type="hdrfilm"><rfilter type="box"/></film></sensor>'
+)
+_NEAR_QUAD = (
+    '<shape type="rectangle"><transform name="to_world"><translate z="2.2"/></transform></shape>'
+)
+_FLOOR = ('<shape type="rectangle"><transform name="to_world"><scale value="5"/>'
+          '<rotate x="1" angle="-90"/><translate y="-1"/></transform></shape>')  # fmt: skip
+_FAR_MESH = '<shape type="ply"><string name="filename" value="meshes/tri.ply"/></shape>'
+
+
+@pytest.mark.parametrize(
+    ("clip", "body", "warning"),
+    [
+        ("", f"{_SHAPE}\n{_FLOOR}", None),  # the floor passes under the camera's tip
+        ('<float name="near_clip" value="0.5"/>', f"{_SHAPE}\n{_NEAR_QUAD}",
+         ("scene.xml:4:", "comes within near_clip=0.5")),
+        ('<float name="far_clip" value="3.6"/>', f"{_SHAPE}\n{_FLOOR}",  # the cube ends at 3.5
+         ("scene.xml:4:", "reaches beyond far_clip=3.6")),
+        ('<float name="far_clip" value="20"/>', f"{_SHAPE}\n{_FLOOR}", None),
+        ('<float name="far_clip" value="1"/>', _FAR_MESH, ("scene.xml:3:", "far_clip=1")),
+    ],
+)  # fmt: skip
+def test_clip_planes_warn_where_mitsuba_hides_geometry(
+    tmp_path: Path, clip: str, body: str, warning: tuple[str, str] | None
+) -> None:
+    """Mitsuba's camera hides geometry before near_clip and behind far_clip; ours does
+    not clip, so the import names each shape that may lie there."""
+    shutil.copytree(DATA / "meshes", tmp_path / "meshes")
+    _, warnings = load_body(tmp_path, body, sensor=_CLIP_SENSOR.format(clip=clip))
+    warnings = [w for w in warnings if "<integrator>" not in w]
+    if warning is None:
+        assert warnings == []
+    else:
+        assert len(warnings) == 1 and warnings[0].startswith(warning[0]), warnings
+        assert warning[1] in warnings[0] and "mltfarm does not clip" in warnings[0]
+        assert warnings[0] in load_compiled(tmp_path / "scene.xml").warnings  # reach the job
+
+
+def test_clip_planes_must_be_ordered(tmp_path: Path) -> None:
+    sensor = _CLIP_SENSOR.format(clip='<float name="near_clip" value="5"/>'
+                                 '<float name="far_clip" value="2"/>')  # fmt: skip
+    with pytest.raises(SceneError, match="needs 0 < near_clip < far_clip, got 5 and 2"):
+        load_body(tmp_path, _SHAPE, sensor=sensor)
 
 
 def test_conductor_eta_without_k_uses_mitsuba_k_1(tmp_path: Path) -> None:

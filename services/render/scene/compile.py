@@ -107,6 +107,18 @@ def compile_scene(desc: SceneDescription, base_dir: Path | None = None) -> Compi
     )
 
 
+def world_triangles(shape: Shape, base_dir: Path, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """One shape's world-space vertices (V, 3) float64 and triangles (F, 3) int32, as
+    :func:`compile_scene` builds them (for checks on the geometry before compiling)."""
+    v, f, _, _ = _shape_mesh(shape, base_dir, index)
+    return prim.transform_mesh(np.array(shape.to_world, dtype=np.float64), v, None)[0], f
+
+
+def fov_x(desc: SceneDescription) -> float:
+    """The horizontal field of view of ``desc``'s camera, in radians."""
+    return _fov_x(desc)
+
+
 def _fov_x(desc: SceneDescription) -> float:
     """Resolve Mitsuba's fov_axis into a horizontal field of view in radians."""
     w, h = desc.film.width, desc.film.height

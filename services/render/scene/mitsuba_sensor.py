@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .mitsuba_clip import FAR_CLIP, NEAR_CLIP
 from .mitsuba_parse import Context, Node, Props, build
 from .model import MAX_DEPTH, Camera, Film
 
@@ -39,14 +40,18 @@ class SensorResult:
     camera: Camera
     film: Film
     sample_count: int | None
+    clip: tuple[float, float] = (NEAR_CLIP, FAR_CLIP)  # Mitsuba's near_clip, far_clip
+    clip_given: bool = False  # set in the XML (not Mitsuba's defaults)
 
 
 def parse_sensor(ctx: Context, node: Node) -> SensorResult:
     if node.attrib.get("type") != "perspective":
         raise ctx.error(node, "is not supported (supported sensor types: perspective)")
     props = Props(ctx, node, _SENSOR_PARAMS, nested=("film", "sampler"))
-    for name in ("near_clip", "far_clip"):
-        props.ignore(name, "mltfarm does not clip camera rays")
+    near, far = props.float("near_clip", NEAR_CLIP), props.float("far_clip", FAR_CLIP)
+    if not 0 < near < far:
+        raise ctx.error(props.where("near_clip"), f"needs 0 < near_clip < far_clip, got"
+                        f" {near:g} and {far:g}")  # fmt: skip
     for name in ("shutter_open", "shutter_close"):
         props.ignore(name, "the scene has no motion")
     for name in ("principal_point_offset_x", "principal_point_offset_y"):
@@ -78,7 +83,8 @@ def parse_sensor(ctx: Context, node: Node) -> SensorResult:
     if samplers:  # any sampler type: only the count matters to mltfarm
         sample_count = Props(ctx, samplers[0], None).int("sample_count", 4)
     camera = build(ctx, node, Camera, to_world=matrix4(m), fov=fov, fov_axis=axis)
-    return SensorResult(camera, film, sample_count)
+    given = props.has("near_clip") or props.has("far_clip")
+    return SensorResult(camera, film, sample_count, (near, far), given)
 
 
 def _fov(ctx: Context, props: Props) -> tuple[float, str]:

@@ -21,14 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from .mitsuba_bsdf import Bsdfs
+from .mitsuba_clip import clipped_shapes
 from .mitsuba_parse import Context, Node, Props, build, check_attributes, parse_file, substitute
 from .mitsuba_sensor import matrix4, parse_integrator, parse_sensor
 from .model import (
     MAX_DEPTH,
-    Camera,
     ConstantLight,
     Diffuse,
-    Film,
     Light,
     PointLight,
     SceneDescription,
@@ -143,6 +142,7 @@ class _Importer:
         self.bsdfs = Bsdfs(self.ctx)
         self.shapes: list[Shape] = []
         self.shape_lines: list[int] = []
+        self.shape_nodes: list[Node] = []
         self.lights: list[Light] = []
 
     def run(self) -> MitsubaImport:
@@ -154,9 +154,7 @@ class _Importer:
             if child.tag == "bsdf":
                 self.bsdfs.register(child)
         self.bsdfs.build_all()  # document order; references may point forward
-        camera: Camera | None = None
-        film = Film(width=768, height=576)
-        sample_count = None
+        sensor = None
         max_depth: int | None = None
         for child in root.children:
             if child.tag in ("default", "bsdf"):
@@ -165,9 +163,8 @@ class _Importer:
                 self._shape(child)
             elif child.tag == "emitter":
                 self.lights.append(self._emitter(child))
-            elif child.tag == "sensor" and camera is None:
+            elif child.tag == "sensor" and sensor is None:
                 sensor = parse_sensor(ctx, child)
-                camera, film, sample_count = sensor.camera, sensor.film, sensor.sample_count
             elif child.tag == "sensor":
                 ctx.warn(child, "is ignored: only the first sensor is rendered")
             elif child.tag == "integrator" and max_depth is None:
@@ -180,7 +177,7 @@ class _Importer:
                     "is not supported in <scene> (supported elements:"
                     f" {', '.join(SCENE_ELEMENTS)})",
                 )
-        if camera is None:
+        if sensor is None:
             raise ctx.error(
                 root,
                 'has no <sensor type="perspective">; mltfarm needs an explicit camera'
@@ -194,11 +191,15 @@ class _Importer:
             )
             max_depth = MAX_DEPTH
         desc = build(
-            ctx, root, SceneDescription, name=self.path.stem, camera=camera, film=film,
-            max_depth=max_depth, materials=self.bsdfs.materials, shapes=self.shapes,
-            lights=self.lights,
+            ctx, root, SceneDescription, name=self.path.stem, camera=sensor.camera,
+            film=sensor.film, max_depth=max_depth, materials=self.bsdfs.materials,
+            shapes=self.shapes, lights=self.lights,
         )  # fmt: skip
-        return MitsubaImport(desc, ctx.warnings, sample_count, self.shape_lines)
+        near, far = sensor.clip
+        for i, what in clipped_shapes(desc, self.path.parent, near, far, sensor.clip_given):
+            ctx.warn(self.shape_nodes[i], f"{what}: Mitsuba 3 hides that part from camera"
+                     " rays, mltfarm does not clip them, so the images differ there")  # fmt: skip
+        return MitsubaImport(desc, ctx.warnings, sensor.sample_count, self.shape_lines)
 
     def _check_root(self, root: Node) -> None:
         if root.tag != "scene":
@@ -272,6 +273,7 @@ class _Importer:
             build(ctx, node, Shape, to_world=matrix4(m), flip_normals=flip, **fields)
         )
         self.shape_lines.append(node.line)
+        self.shape_nodes.append(node)
 
     def _has_normals(self, fields: dict[str, object]) -> bool:
         name = fields.get("filename")
