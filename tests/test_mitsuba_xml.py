@@ -80,7 +80,9 @@ def test_full_scene_camera_film_integrator() -> None:
     assert (d.film.width, d.film.height, d.max_depth) == (64, 48, 6)
     assert imp.sample_count == 16  # from $spp
     assert d.name == "full"
-    assert imp.warnings == []  # near_clip 0.01 hides nothing of this scene
+    assert imp.warnings == [
+        'full.xml:14: <float name="shutter_close"> is ignored: the scene has no motion'
+    ]  # and Mitsuba's near_clip 0.01 hides nothing of this scene
 
 
 def test_full_scene_materials() -> None:
@@ -154,7 +156,7 @@ def test_full_scene_lights() -> None:
 def test_full_scene_compiles_with_meshes() -> None:
     compiled = load_compiled(FULL)
     assert compiled.width == 64 and compiled.n_triangles > 100
-    assert compiled.warnings == import_mitsuba_xml(FULL).warnings == []
+    assert compiled.warnings == import_mitsuba_xml(FULL).warnings != []
 
 
 # -- transforms -------------------------------------------------------------------------

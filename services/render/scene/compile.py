@@ -148,8 +148,8 @@ def _shape_mesh(
         v, f, _, uv = prim.disk(shape.subdivisions)
         return v, f, None, uv
     if shape.type == "sphere":
-        v, f, n, uv = prim.sphere(shape.subdivisions)
-        return v, f, None if shape.face_normals else n, uv
+        v, f, sn, uv = prim.sphere(shape.subdivisions)
+        return v, f, None if shape.face_normals else sn, uv
     if shape.type == "mesh":
         v = np.array(shape.vertices, dtype=np.float64)
         f = np.array(shape.indices, dtype=np.int32)
@@ -252,7 +252,7 @@ def _light_table(
     n = len(rows)
 
     def col(name: str, shape: tuple[int, ...], dtype: type, default: object = 0) -> np.ndarray:
-        out = np.full((n, *shape), default, dtype=dtype)
+        out: np.ndarray = np.full((n, *shape), default, dtype=dtype)
         for i, r in enumerate(rows):
             if name in r:
                 out[i] = r[name]

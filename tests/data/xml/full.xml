@@ -11,7 +11,7 @@
     <sensor type="perspective">
         <float name="fov" value="40"/>
         <string name="fov_axis" value="y"/>
-        <float name="near_clip" value="0.01"/>
+        <float name="shutter_close" value="0.5"/>
         <transform name="to_world">
             <lookat origin="0, 1, 5" target="0, 1, 0" up="0, 1, 0"/>
             <translate x="0.5"/>
