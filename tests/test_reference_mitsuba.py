@@ -13,7 +13,8 @@ This test renders the same XML with our integrators over several seeds and check
   of a 1 % family-wise error over all blocks and channels; and the chi-square of the
   (normal-equivalent) luminance z-scores over the blocks must have p > 1e-3.
 
-Scenes: ``box_diffuse`` (diffuse, one-sided and two-sided, area + point light),
+Scenes: ``box_diffuse`` (diffuse, one-sided and two-sided, point light and an area
+light without a ``<bsdf>``, which Mitsuba makes reflect nothing: issue 19),
 ``specular`` (perfect mirror, glass sphere, smooth gold conductor, spot + area light),
 ``rough`` (GGX gold sphere, Beckmann copper block, GGX mirror panel, constant
 environment + area + point light; 96x64, fov_axis y). The default suite runs a fast

@@ -68,7 +68,7 @@
             <scale x="0.3" y="0.25"/>
             <lookat origin="0.1, 0.995, -0.1" target="0.1, 0, -0.1" up="0, 0, 1"/>
         </transform>
-        <ref id="white"/>
+        <!-- no <bsdf>: Mitsuba gives an emitter a diffuse BSDF of reflectance 0 -->
         <emitter type="area">
             <rgb name="radiance" value="8, 7, 5"/>
         </emitter>
