@@ -801,9 +801,9 @@ def test_export_rejects_scaled_camera(tmp_path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def mi():  # type: ignore[no-untyped-def]
-    mitsuba = pytest.importorskip("mitsuba")
-    mitsuba.set_variant("scalar_rgb")
-    return mitsuba
+    from mitsuba_audit import import_mitsuba  # skips without Mitsuba, except under CI=true
+
+    return import_mitsuba()
 
 
 @pytest.mark.mitsuba

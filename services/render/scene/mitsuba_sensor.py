@@ -2,7 +2,8 @@
 (part of :mod:`.mitsuba_xml`).
 
 Only a ``perspective`` sensor with an ``hdrfilm`` is supported; the reconstruction
-filter is always box (others fall back with a warning). The sampler only yields a
+filter is always box (others, Mitsuba's default gaussian included, fall back with a
+warning: the image mean agrees within 0.15 %, edge pixels do not). The sampler only yields a
 sample-count hint. Integrators that converge to the path-traced image are accepted
 and contribute ``max_depth`` (Mitsuba's -1 = infinite is clamped to ``MAX_DEPTH``).
 """
@@ -27,6 +28,8 @@ _SENSOR_PARAMS = ("fov", "fov_axis", "focal_length", "to_world", "near_clip", "f
 _FILM_PARAMS = ("width", "height", "pixel_format", "component_format", "file_format",
                 "sample_border", "crop_offset_x", "crop_offset_y", "crop_width",
                 "crop_height")  # fmt: skip
+_GAUSSIAN = ("the image mean is the same, but edges are sharper than in Mitsuba's render"
+             " (docs/mitsuba-import.md)")  # fmt: skip
 _INTEGRATOR_PARAMS = ("max_depth", "rr_depth", "hide_emitters", "samples_per_pass", "timeout")
 
 
@@ -77,7 +80,7 @@ def parse_sensor(ctx: Context, node: Node) -> SensorResult:
         film = parse_film(ctx, films[0])
     else:
         ctx.warn(node, "has no <film>: using Mitsuba's default 768x576 with a box filter"
-                 " (Mitsuba's default filter is gaussian)")  # fmt: skip
+                 f" (Mitsuba's default filter is gaussian; {_GAUSSIAN})")  # fmt: skip
         film = Film(width=768, height=576)
     sample_count = None
     if samplers:  # any sampler type: only the count matters to mltfarm
@@ -130,9 +133,11 @@ def parse_film(ctx: Context, node: Node) -> Film:
     if len(filters) > 1:
         raise ctx.error(filters[1], "is a second reconstruction filter")
     if not filters:
-        ctx.warn(node, "has no <rfilter>: Mitsuba's default is gaussian, mltfarm uses box")
+        ctx.warn(node, f"has no <rfilter>: Mitsuba's default is gaussian, mltfarm uses box;"
+                 f" {_GAUSSIAN}")  # fmt: skip
     elif filters[0].attrib.get("type") != "box":
-        ctx.warn(filters[0], "is replaced by a box filter (the only one mltfarm supports)")
+        ctx.warn(filters[0], "is replaced by a box filter (the only one mltfarm supports);"
+                 f" {_GAUSSIAN}")  # fmt: skip
     else:
         Props(ctx, filters[0], None)  # well-formed; filter parameters do not matter
     return build(ctx, node, Film, width=width, height=height)
