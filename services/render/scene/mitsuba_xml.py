@@ -4,13 +4,14 @@ Supported: a ``perspective`` sensor with ``hdrfilm`` (box filter) and any sample
 path-style integrators (``max_depth``), shapes ``obj ply rectangle cube disk sphere``
 with a nested or referenced BSDF and a nested ``area`` emitter, the BSDFs of
 :mod:`.mitsuba_bsdf`, emitters ``point spot constant``, and ``<default>``/``$name``
-parameters. Anything else raises :class:`~.compile.SceneError` naming the file, line,
-element and what is supported, so nothing is silently rendered wrong. Parameters
-that cannot change the converged image (clip planes, filters, sampler settings) are
-ignored, with a warning where a Mitsuba render could look different.
+parameters. Every default is Mitsuba 3's (checked against Mitsuba 3.9.1 by
+tests/test_mitsuba_defaults.py). Anything else raises :class:`~.compile.SceneError`
+naming the file, line, element and what is supported; what is accepted but not
+reproduced exactly (the gaussian filter, clip planes, max_depth beyond 64) comes with a
+warning. docs/mitsuba-import.md lists both, with their measured effects.
 
 Module layout: :mod:`.mitsuba_parse` (tree, values, transforms), :mod:`.mitsuba_bsdf`,
-:mod:`.mitsuba_sensor`, and this module (scene, shapes, emitters).
+:mod:`.mitsuba_sensor`, :mod:`.mitsuba_clip`, and this module (scene, shapes, emitters).
 """
 
 from __future__ import annotations
