@@ -4,7 +4,7 @@ the same farm-wide numbers)."""
 from __future__ import annotations
 
 from mltfarm.services.jobs import JobState
-from mltfarm.services.redis_keys import TASK_SECONDS_BUCKETS
+from mltfarm.services.queue.base import TASK_SECONDS_BUCKETS
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
 

@@ -6,8 +6,14 @@ import math
 import time
 from typing import Any, Literal
 
-from mltfarm.services.jobs import MLT_INTEGRATORS, MUTATIONS, Job, RenderParams
-from mltfarm.services.redis_keys import DEFAULT_PRIORITY, PRIORITIES
+from mltfarm.services.jobs import (
+    DEFAULT_PRIORITY,
+    MLT_INTEGRATORS,
+    MUTATIONS,
+    PRIORITIES,
+    Job,
+    RenderParams,
+)
 from pydantic import BaseModel, ConfigDict, Field
 
 JobStateName = Literal[

@@ -122,6 +122,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("worker", help="run a worker (one process per core)")
     _farm_flags(p, redis_required=True)
     p.add_argument("--procs", type=int, help="worker processes (default: cores)")
+    p.add_argument(
+        "--id",
+        dest="worker_id",
+        help="a stable worker id (unique per live process): a restarted worker under it "
+        "takes over the dead one's tasks at once",
+    )
 
     p = sub.add_parser("api", help="run the REST API")
     _farm_flags(p)
@@ -282,7 +288,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
     _logging(args.log_level)
     fs = _settings(args)
-    agent = WorkerAgent(backend_for(fs), fs, procs=args.procs)
+    agent = WorkerAgent(backend_for(fs), fs, procs=args.procs, worker_id=args.worker_id)
     _stop_on_signals(agent.drain, agent.hard_stop)
     logging.getLogger("mltfarm.worker").info(
         "worker %s: %d procs on %s", agent.id, agent.procs, fs.redis_url
@@ -415,6 +421,7 @@ def cmd_farm(args: argparse.Namespace) -> int:
     """Start a farm on this machine and keep it running; Ctrl-C (or SIGTERM) stops it."""
     import secrets
     import shutil
+    import socket
 
     from mltfarm.services.settings import FarmSettings
     from mltfarm.services.supervisor import ComponentSpec, Supervisor
@@ -445,7 +452,7 @@ def cmd_farm(args: argparse.Namespace) -> int:
         ("api", [*py, "api", "--host", args.host, "--port", str(args.port)]),
         ("scheduler", [*py, "scheduler"]),
         ("merger", [*py, "merger"]),
-        ("worker", [*py, "worker", *workers]),
+        ("worker", [*py, "worker", *workers, "--id", f"{socket.gethostname()}:{args.port}"]),
     ):
         specs.append(ComponentSpec(name, cmd, env, stop_timeout=fs.shutdown_grace_seconds + 15))
     sup = Supervisor(specs, fs.supervisor_config(), _component_publisher(url, fs.namespace))

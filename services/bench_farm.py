@@ -175,7 +175,7 @@ def bench_merge(a) -> dict:
     import numpy as np
     from mltfarm.services.jobs import JobState, RenderParams, make_job
     from mltfarm.services.queue.base import ClaimedTask, QueueConfig
-    from mltfarm.services.queue.redis_streams import RedisBackend
+    from mltfarm.services.queue.redis_backend import RedisBackend
     from mltfarm.services.render import imageio, kernel
     from mltfarm.services.storage import Storage, encode_result
 

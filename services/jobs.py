@@ -18,9 +18,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from .redis_keys import DEFAULT_PRIORITY, PRIORITIES
 from .settings import FarmSettings
 
+PRIORITIES = 10  # priority levels 0..9, 9 = most urgent
+DEFAULT_PRIORITY = 5
 MLT_INTEGRATORS = ("pssmlt", "mmlt", "mlt")
 INTEGRATORS = ("pt", "bdpt", *MLT_INTEGRATORS)
 
@@ -192,6 +193,7 @@ class Job:
     units_done: int = 0
     units_dropped: int = 0
     running: int = 0
+    queued: int = 0
     norm: str = ""
     b: float | None = None
     b_se: float | None = None
@@ -222,6 +224,7 @@ class Job:
         "units_done",
         "units_dropped",
         "running",
+        "queued",
         "width",
         "height",
         "merge_units",

@@ -106,6 +106,7 @@ class Scheduler:
     def tick(self) -> None:
         for job_id in self.backend.active_job_ids():
             try:
+                self.backend.repair_index(job_id)
                 self.reconcile(job_id)
             except Exception:
                 log.exception("reconcile %s failed", job_id)

@@ -21,6 +21,7 @@ class FarmSettings(BaseSettings):
 
     # connections and storage
     redis_url: str = "redis://127.0.0.1:6379/0"
+    redis_cluster: bool | None = Field(None, description="None: ask the server")
     namespace: str = Field("mltfarm", pattern=r"^[A-Za-z0-9_.-]{1,40}$")
     storage_dir: Path = Path("farm-data")
     api_token: str | None = None

@@ -39,6 +39,9 @@ class WorkerAgent:
         self.storage = Storage(settings.storage_dir)
         self.procs = max(1, int(procs or os.cpu_count() or 1))
         self.host = socket.gethostname()
+        # an explicit id names a worker that survives restarts (farm up gives one): a new
+        # process under it takes over from a dead one, see _take_over
+        self._named = worker_id is not None
         self.id = worker_id or f"{self.host}-{os.getpid()}-{secrets.token_hex(3)}"
         self.started_at = time.time()
         self._draining = threading.Event()
@@ -50,6 +53,7 @@ class WorkerAgent:
 
     # -- lifecycle ----------------------------------------------------------------------------
     def start(self) -> None:
+        self._take_over()
         self._heartbeat_once()
         for i in range(self.procs):
             t = threading.Thread(target=self._slot, args=(i,), name=f"slot-{i}", daemon=True)
@@ -87,6 +91,24 @@ class WorkerAgent:
         self._draining.set()
         self._hard.set()
         self._wake()
+
+    def _take_over(self) -> None:
+        """A named worker that starts while its record says it is alive replaces a process
+        that died (SIGKILL, OOM): end that one's leases now, so its tasks are redelivered at
+        once rather than after a lease. (Two live processes must not share an id: the
+        older one's results would be fenced off.)"""
+        if not self._named:
+            return
+        try:
+            rec = self.backend.worker_record(self.id)
+            if rec is None or rec.get("state") == "stopped":
+                return
+            n = self.backend.expire_worker(self.id, self.backend.active_job_ids())
+        except TRANSIENT as e:
+            log.warning("worker %s: cannot take over from its previous process: %s", self.id, e)
+            return
+        if n:
+            log.warning("worker %s: took over %d task(s) of its previous process", self.id, n)
 
     # -- heartbeats -------------------------------------------------------------------------------
     def _info(self) -> dict[str, Any]:
@@ -139,16 +161,10 @@ class WorkerAgent:
             log.exception("slot %d: cannot start an executor process", i)
             return
         consumer = f"{self.id}/{i}"
-        reclaim_every = self.settings.lease_seconds / 2
-        last_reclaim = 0.0
         try:
             while not self._draining.is_set():
                 try:
-                    now = time.monotonic()
-                    reclaim = now - last_reclaim >= reclaim_every
-                    r = self.backend.claim(self.id, consumer, reclaim)
-                    if reclaim:
-                        last_reclaim = now
+                    r = self.backend.claim(self.id, consumer, True)
                     if isinstance(r, str):
                         self.backend.wait_for_work(r, self.settings.idle_wait_seconds)
                         continue

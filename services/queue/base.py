@@ -1,11 +1,12 @@
-"""The queue/state protocol shared by the Redis Streams and in-memory backends.
+"""The queue/state protocol shared by the Redis and in-memory backends.
 
 Semantics (both backends, checked by the same contract tests):
 
 * ``claim`` hands out at most one task; it increments the task's ``attempt`` (the fencing
-  token) and gives the caller a lease of ``lease_ms``. Tasks of more urgent priorities come
-  first; within a priority, first in first out. A task whose lease expired is handed out
-  again (a new attempt) and the expiry counts as a failure of the previous holder.
+  token) and gives the caller a lease of ``lease_ms``. Jobs of more urgent priorities come
+  first, then older jobs; within a job, first in first out (units in index order, retries
+  and hand-backs at the end). A task whose lease expired is handed out again (a new
+  attempt) and the expiry counts as a failure of the previous holder.
 * ``heartbeat`` renews a lease: ``OK``, ``LOST`` (another attempt owns the task: stop,
   the result would be rejected) or ``CANCEL`` (the job is canceled or failed: stop now).
 * ``complete``/``fail``/``release`` carry the attempt; a mismatch answers ``STALE`` and
@@ -14,6 +15,8 @@ Semantics (both backends, checked by the same contract tests):
   ``fatal``), then fails the job. A worker with ``ban_after`` failures on a job is not
   given its tasks any more.
 * ``release`` hands a task back (graceful shutdown) without counting a failure.
+* ``expire_worker`` ends the leases of a worker process that died and was replaced under
+  the same id, so its tasks are redelivered at once instead of after the lease.
 """
 
 from __future__ import annotations
@@ -51,10 +54,11 @@ class Outcome(StrEnum):
     JOB_FAILED = "JOB_FAILED"
 
 
+TASK_SECONDS_BUCKETS = (1, 5, 10, 30, 60, 120, 300, 600)
+
+
 def seconds_bucket(secs: float) -> str:
     """The task-latency histogram bucket (upper bound) of a duration."""
-    from ..redis_keys import TASK_SECONDS_BUCKETS
-
     for b in TASK_SECONDS_BUCKETS:
         if secs <= b:
             return str(b)
@@ -126,6 +130,7 @@ class Backend(Protocol):
     def done_indices(self, job_id: str, kind: str) -> list[int]: ...
     def drop_queued(self, job_id: str, kind: str, keep_one: bool = False) -> int: ...
     def requeue_done(self, job_id: str, tid: str, reason: str) -> bool: ...
+    def repair_index(self, job_id: str) -> None: ...
 
     # worker side -----------------------------------------------------------------------------
     def claim(self, worker: str, consumer: str, reclaim: bool = True) -> ClaimedTask | str: ...
@@ -141,6 +146,8 @@ class Backend(Protocol):
     ) -> Outcome: ...
     def fail(self, t: ClaimedTask, error: str, fatal: bool = False) -> Outcome: ...
     def release(self, t: ClaimedTask) -> Outcome: ...
+    def expire_worker(self, wid: str, job_ids: list[str]) -> int: ...
+    def worker_record(self, wid: str) -> dict[str, Any] | None: ...
     def worker_heartbeat(self, info: dict[str, Any]) -> None: ...
     def worker_stopped(self, wid: str) -> None: ...
     def list_workers(self) -> list[dict[str, Any]]: ...

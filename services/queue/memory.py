@@ -1,17 +1,22 @@
 """An in-process backend with the same semantics as the Redis one (the embedded local farm,
-and unit tests). Thread-safe; leases are deadlines checked when a worker claims."""
+and unit tests). Thread-safe; leases are deadlines checked when a worker claims.
+
+Like the Redis backend, every job has its own queue (units in index order, retries at the
+end); a claim tries the most urgent, then the oldest job first.
+"""
 
 from __future__ import annotations
 
 import copy
 import threading
 import time
-from collections import OrderedDict
+from collections import deque
 from typing import Any
 
-from ..jobs import TERMINAL, Job
-from ..redis_keys import DEFAULT_PRIORITY, PRIORITIES
+from ..jobs import PRIORITIES, TERMINAL, Job
 from .base import ClaimedTask, Outcome, QueueConfig, component_key, seconds_bucket
+
+_NOT_RUNNING = "NOT_RUNNING"
 
 
 class MemoryBackend:
@@ -20,14 +25,12 @@ class MemoryBackend:
         self._lock = threading.RLock()
         self._bell = threading.Condition(self._lock)
         self._seq = 0
-        self._eid = 0
         self.jobs: dict[str, Job] = {}
         self.plans: dict[str, dict[str, Any]] = {}
         self.order: list[str] = []
         self.tasks: dict[tuple[str, str], dict[str, Any]] = {}
-        self.queues: dict[int, OrderedDict[int, tuple[str, str]]] = {
-            p: OrderedDict() for p in range(PRIORITIES)
-        }
+        self.queues: dict[str, deque[tuple[str, int]]] = {}
+        self.running: dict[str, set[str]] = {}
         self.wfail: dict[str, dict[str, int]] = {}
         self.done: dict[tuple[str, str], set[int]] = {}
         self.workers: dict[str, dict[str, Any]] = {}
@@ -49,38 +52,33 @@ class MemoryBackend:
     def _count(self, name: str, v: float = 1.0) -> None:
         self.counters[name] = self.counters.get(name, 0.0) + v
 
-    def _push(self, job: Job, tid: str) -> None:
-        self._eid += 1
+    def _push(self, job: Job, tid: str, first: bool = False) -> None:
         t = self.tasks[(job.id, tid)]
-        t["entry"] = self._eid
+        t["entry"] = t.get("entry", 0) + 1
         t["state"] = "queued"
-        self.queues[job.priority][self._eid] = (job.id, tid)
-
-    def _drop_entry(self, t: dict[str, Any]) -> None:
-        for q in self.queues.values():
-            q.pop(t.get("entry", -1), None)
-
-    def _tids(self, job: Job) -> list[str]:
-        tids = [f"b{i}" for i in range(job.n_bootstrap)]
-        if job.n_bootstrap:
-            tids.append("n0")
-        return tids + [f"u{i}" for i in range(job.n_units)]
+        q = self.queues.setdefault(job.id, deque())
+        (q.appendleft if first else q.append)((tid, t["entry"]))
+        job.queued += 1
+        self._ring()
 
     def _purge(self, job: Job, kind: str, keep_one: bool) -> int:
-        n, kept = 0, not keep_one
-        for tid in self._tids(job):
-            if kind and tid[0] != kind:
-                continue
+        n, kept, keep = 0, not keep_one, deque()
+        for tid, entry in self.queues.get(job.id, ()):
             t = self.tasks.get((job.id, tid))
-            if t and t["state"] == "queued":
-                if not kept:
-                    kept = True
-                    continue
-                self._drop_entry(t)
+            if not t or t["state"] != "queued" or t["entry"] != entry:
+                continue  # stale entry
+            if kind and tid[0] != kind:
+                keep.append((tid, entry))
+            elif not kept:
+                kept = True
+                keep.append((tid, entry))
+            else:
                 t["state"] = "dropped"
                 n += 1
+                job.queued -= 1
                 if tid[0] == "u":
                     job.units_dropped += 1
+        self.queues[job.id] = keep
         return n
 
     def _terminal(self, job: Job, state: str, err: str | None) -> None:
@@ -91,8 +89,17 @@ class MemoryBackend:
         self._purge(job, "", False)
         self._emit(type="state", job=job.id, state=state)
 
-    def _live(self, job_id: str) -> Job | None:
-        return self.jobs.get(job_id)
+    def _fail_task(self, job: Job, tid: str, t: dict, err: str, fatal: bool) -> bool:
+        """Count a failure of the task's attempt; True if that failed the job."""
+        t["failures"] += 1
+        t["error"] = err
+        self._emit(type="task_failed", job=job.id, tid=tid, error=err)
+        if fatal or t["failures"] >= self.config.max_attempts:
+            t["state"] = "failed"
+            msg = err if fatal else f"task {tid} failed {t['failures']} times; last error: {err}"
+            self._terminal(job, "failed", msg)
+            return True
+        return False
 
     # -- jobs ----------------------------------------------------------------------------------
     def create_job(self, job: Job, plan: dict[str, Any]) -> None:
@@ -165,13 +172,17 @@ class MemoryBackend:
             if job is None:
                 return False
             self._end(job_id, "canceled", None)
-            for tid in self._tids(job):
-                self.tasks.pop((job_id, tid), None)
+            for key in [k for k in self.tasks if k[0] == job_id]:
+                del self.tasks[key]
+            for d in (self.queues, self.running, self.plans, self.wfail):
+                d.pop(job_id, None)
             del self.jobs[job_id]
-            self.plans.pop(job_id, None)
             self.order.remove(job_id)
             self._emit(type="deleted", job=job_id)
             return True
+
+    def repair_index(self, job_id: str) -> None:
+        """Nothing to repair: this backend changes everything under one lock."""
 
     # -- tasks ---------------------------------------------------------------------------------
     def enqueue(self, job_id: str, kind: str, indices: list[int], costs: list[float]) -> int:
@@ -184,26 +195,17 @@ class MemoryBackend:
                 tid = f"{kind}{int(i)}"
                 if (job_id, tid) in self.tasks:
                     continue
-                self.tasks[(job_id, tid)] = {
-                    "kind": kind,
-                    "index": int(i),
-                    "state": "queued",
-                    "attempt": 0,
-                    "failures": 0,
-                    "cost": float(c),
-                    "result": "",
-                    "error": "",
-                }
+                self.tasks[(job_id, tid)] = {"kind": kind, "index": int(i), "attempt": 0,
+                                             "failures": 0, "cost": float(c), "entry": 0,
+                                             "result": "", "error": ""}  # fmt: skip
                 self._push(job, tid)
                 n += 1
-            if n:
-                self._ring()
             return n
 
     def task_info(self, job_id: str, tid: str) -> dict[str, str]:
         with self._lock:
             t = self.tasks.get((job_id, tid))
-            return {k: str(v) for k, v in t.items()} if t else {}
+            return {k: str(v) for k, v in t.items() if k != "lease_until"} if t else {}
 
     def done_indices(self, job_id: str, kind: str) -> list[int]:
         with self._lock:
@@ -230,113 +232,110 @@ class MemoryBackend:
                 job.norm = ""
             t.update(result="", error=reason)
             self._push(job, tid)
-            self._ring()
             if job.state == "merging":
                 job.state = "rendering"
             return True
 
     # -- worker side ---------------------------------------------------------------------------
-    def _try(self, job_id: str, tid: str, worker: str, consumer: str) -> ClaimedTask | str | None:
-        job, t = self.jobs.get(job_id), self.tasks.get((job_id, tid))
-        if job is None or t is None:
-            return None
-        if job.state in TERMINAL:
-            t["state"] = "dropped"
-            return None
-        if self.wfail.get(job_id, {}).get(worker, 0) >= self.config.ban_after:
-            self._push(job, tid)
-            return "BANNED"
+    def _take(self, job: Job, tid: str, worker: str, consumer: str) -> ClaimedTask:
+        t = self.tasks[(job.id, tid)]
         t["attempt"] += 1
         t.update(state="running", worker=worker, consumer=consumer, claimed_at=time.time())
         t["lease_until"] = time.monotonic() + self.config.lease_ms / 1e3
+        self.running.setdefault(job.id, set()).add(tid)
         job.running += 1
-        return ClaimedTask(job_id, tid, t["attempt"], consumer, worker, str(t["entry"]))
+        return ClaimedTask(job.id, tid, t["attempt"], consumer, worker)
+
+    def _claim_in(self, job: Job, worker: str, consumer: str, reclaim: bool):
+        banned = self.wfail.get(job.id, {}).get(worker, 0) >= self.config.ban_after
+        if reclaim:
+            now = time.monotonic()
+            for tid in sorted(self.running.get(job.id, ())):
+                t = self.tasks[(job.id, tid)]
+                if t["lease_until"] >= now:
+                    continue
+                self.running[job.id].discard(tid)
+                job.running -= 1
+                self._count("leases_expired")
+                prev = t.get("worker", "")
+                wf = self.wfail.setdefault(job.id, {})
+                wf[prev] = wf.get(prev, 0) + 1
+                err = f"lease expired: worker {prev} stopped renewing it"
+                if self._fail_task(job, tid, t, err, False):
+                    return None
+                if not banned:
+                    return self._take(job, tid, worker, consumer)
+                self._push(job, tid)
+        if banned:
+            return None
+        q = self.queues.get(job.id, deque())
+        while q:
+            tid, entry = q.popleft()
+            t = self.tasks.get((job.id, tid))
+            if t and t["state"] == "queued" and t["entry"] == entry:
+                job.queued -= 1
+                return self._take(job, tid, worker, consumer)
+        return None
 
     def claim(self, worker: str, consumer: str, reclaim: bool = True) -> ClaimedTask | str:
         with self._lock:
-            now = time.monotonic()
-            if reclaim:
-                expired = [
-                    k
-                    for k, t in self.tasks.items()
-                    if t["state"] == "running" and t["lease_until"] < now
-                ]
-                for job_id, tid in expired:
-                    job, t = self.jobs[job_id], self.tasks[(job_id, tid)]
-                    job.running -= 1
-                    self._count("leases_expired")
-                    if job.state in TERMINAL:
-                        t["state"] = "dropped"
-                        continue
-                    t["failures"] += 1
-                    prev = t.get("worker", "")
-                    wf = self.wfail.setdefault(job_id, {})
-                    wf[prev] = wf.get(prev, 0) + 1
-                    err = f"lease expired: worker {prev} stopped renewing it"
-                    t["error"] = err
-                    self._emit(type="task_failed", job=job_id, tid=tid, error=err)
-                    if t["failures"] >= self.config.max_attempts:
-                        t["state"] = "failed"
-                        msg = f"task {tid} failed {t['failures']} times; last error: {err}"
-                        self._terminal(job, "failed", msg)
-                        continue
-                    self._push(job, tid)
-            for p in reversed(range(PRIORITIES)):
-                q = self.queues[p]
-                rotated: set[int] = set()
-                while q:
-                    eid, (job_id, tid) = next(iter(q.items()))
-                    if eid in rotated:
-                        break
-                    del q[eid]
-                    r = self._try(job_id, tid, worker, consumer)
-                    if isinstance(r, ClaimedTask):
-                        return r
-                    if r == "BANNED":
-                        rotated.add(self._eid)
-            return str(self._seq)
+            token = str(self._seq)
+            live = [j for j in self.jobs.values() if j.state not in TERMINAL]
+            rank = {jid: i for i, jid in enumerate(self.order)}
+            for job in sorted(live, key=lambda j: (-j.priority, rank[j.id])):
+                r = self._claim_in(job, worker, consumer, reclaim)
+                if r is not None:
+                    return r
+            return token
 
     def wait_for_work(self, token: str, timeout: float) -> None:
         with self._bell:
             if self._seq <= int(token or 0):
                 self._bell.wait(timeout)
 
-    def _check(self, t: ClaimedTask) -> tuple[Job | None, dict | None, bool]:
+    def _fence(self, t: ClaimedTask) -> tuple[Job | None, dict | None, str | None]:
+        """The fencing check of complete, fail and release (the Lua prelude's ``fence``).
+
+        ``why`` is None when ``t`` is the task's running attempt, else CANCELED (the job or
+        task is gone), STALE (another attempt owns it) or NOT_RUNNING (this attempt ended)."""
         job, task = self.jobs.get(t.job_id), self.tasks.get((t.job_id, t.tid))
-        ok = bool(job and task and task["attempt"] == t.attempt and task["state"] == "running")
-        return job, task, ok
+        if not job or not task:
+            return None, None, Outcome.CANCELED
+        if task["attempt"] != t.attempt:
+            return job, task, Outcome.STALE
+        if task["state"] != "running":
+            return job, task, _NOT_RUNNING
+        return job, task, None
 
-    def heartbeat(self, t: ClaimedTask) -> Outcome:
-        with self._lock:
-            job, task, ok = self._check(t)
-            if not ok:
-                return Outcome.LOST
-            if job.state in TERMINAL:
-                return Outcome.CANCEL
-            task["lease_until"] = time.monotonic() + self.config.lease_ms / 1e3
-            return Outcome.OK
-
-    def _finish(self, job: Job, task: dict) -> bool:
-        """Common end of a running attempt; False if the job is over (task dropped)."""
+    def _end_attempt(self, job: Job, tid: str, task: dict) -> bool:
+        """The end of a running attempt; False if the job is over (the task is dropped)."""
+        self.running.get(job.id, set()).discard(tid)
         job.running -= 1
         if job.state in TERMINAL:
             task["state"] = "dropped"
             return False
         return True
 
+    def heartbeat(self, t: ClaimedTask) -> Outcome:
+        with self._lock:
+            job, task, why = self._fence(t)
+            if why is not None or job is None or task is None:
+                return Outcome.LOST
+            if job.state in TERMINAL:
+                return Outcome.CANCEL
+            task["lease_until"] = time.monotonic() + self.config.lease_ms / 1e3
+            return Outcome.OK
+
     def complete(self, t, result, counts, seconds, extra=None) -> Outcome:
         with self._lock:
-            job, task = self.jobs.get(t.job_id), self.tasks.get((t.job_id, t.tid))
-            if not job or not task:
-                return Outcome.CANCELED
-            if task["attempt"] != t.attempt:
+            job, task, why = self._fence(t)
+            if why == Outcome.STALE:
                 self._count("stale_rejected")
-                return Outcome.STALE
-            if task["state"] == "done":
+            if why == _NOT_RUNNING and task is not None and task["state"] == "done":
                 return Outcome.DUPLICATE if task["result"] == result else Outcome.STALE
-            if task["state"] != "running":
-                return Outcome.CANCELED
-            if not self._finish(job, task):
+            if why is not None or job is None or task is None:
+                return Outcome.STALE if why == Outcome.STALE else Outcome.CANCELED
+            if not self._end_attempt(job, t.tid, task):
                 return Outcome.CANCELED
             task.update(state="done", result=result, seconds=seconds)
             kind, idx = task["kind"], task["index"]
@@ -352,7 +351,7 @@ class MemoryBackend:
             else:
                 job.norm = result
             for k, v in (extra or {}).items():
-                setattr(job, k, float(v) if k == "b" else v)
+                setattr(job, k, float(v) if k in Job._OPT_FLOAT or k in Job._FLOAT else v)
             w = self.workers.get(t.worker)
             if w is not None:
                 w["tasks_done"] = w.get("tasks_done", 0) + 1
@@ -360,60 +359,58 @@ class MemoryBackend:
             self._count("task_seconds_sum", seconds)
             self._count("task_seconds_count")
             self._count(f"task_seconds_le:{seconds_bucket(seconds)}")
-            self._emit(
-                type="task_done",
-                job=t.job_id,
-                tid=t.tid,
-                kind=kind,
-                index=idx,
-                attempt=t.attempt,
-                result=result,
-            )
+            self._emit(type="task_done", job=t.job_id, tid=t.tid, kind=kind, index=idx,
+                       attempt=t.attempt, result=result)  # fmt: skip
             return Outcome.OK
 
     def fail(self, t: ClaimedTask, error: str, fatal: bool = False) -> Outcome:
         with self._lock:
-            job, task, ok = self._check(t)
-            if not job or not task:
+            job, task, why = self._fence(t)
+            if why is not None or job is None or task is None:
+                return Outcome.CANCELED if why == Outcome.CANCELED else Outcome.STALE
+            if not self._end_attempt(job, t.tid, task):
                 return Outcome.CANCELED
-            if not ok:
-                return Outcome.STALE
-            if not self._finish(job, task):
-                return Outcome.CANCELED
-            task["failures"] += 1
-            task["error"] = error
             wf = self.wfail.setdefault(t.job_id, {})
             wf[t.worker] = wf.get(t.worker, 0) + 1
             w = self.workers.get(t.worker)
             if w is not None:
                 w["tasks_failed"] = w.get("tasks_failed", 0) + 1
             self._count("tasks_failed")
-            self._emit(type="task_failed", job=t.job_id, tid=t.tid, error=error)
-            if fatal or task["failures"] >= self.config.max_attempts:
-                task["state"] = "failed"
-                msg = (
-                    error
-                    if fatal
-                    else (f"task {t.tid} failed {task['failures']} times; last error: {error}")
-                )
-                self._terminal(job, "failed", msg)
+            if self._fail_task(job, t.tid, task, error, fatal):
                 return Outcome.JOB_FAILED
             self._push(job, t.tid)
-            self._ring()
             return Outcome.RETRY
 
     def release(self, t: ClaimedTask) -> Outcome:
         with self._lock:
-            job, task, ok = self._check(t)
-            if not job or not task:
-                return Outcome.CANCELED
-            if not ok:
-                return Outcome.STALE
-            if not self._finish(job, task):
+            job, task, why = self._fence(t)
+            if why is not None or job is None or task is None:
+                return Outcome.CANCELED if why == Outcome.CANCELED else Outcome.STALE
+            if not self._end_attempt(job, t.tid, task):
                 return Outcome.CANCELED
             self._push(job, t.tid)
-            self._ring()
             return Outcome.OK
+
+    def expire_worker(self, wid: str, job_ids: list[str]) -> int:
+        with self._lock:
+            n = 0
+            for j in job_ids:
+                job = self.jobs.get(j)
+                if job is None or job.state in TERMINAL:
+                    continue
+                for tid in sorted(self.running.get(j, ()), reverse=True):
+                    t = self.tasks[(j, tid)]
+                    if t.get("worker") != wid:
+                        continue
+                    self.running[j].discard(tid)
+                    job.running -= 1
+                    self._count("leases_expired")
+                    n += 1
+                    err = f"worker {wid} died (its process was replaced)"
+                    if self._fail_task(job, tid, t, err, False):
+                        break
+                    self._push(job, tid, first=True)
+            return n
 
     def worker_heartbeat(self, info: dict[str, Any]) -> None:
         with self._lock:
@@ -425,6 +422,11 @@ class MemoryBackend:
         with self._lock:
             if wid in self.workers:
                 self.workers[wid].update(state="stopped", current=[])
+
+    def worker_record(self, wid: str) -> dict[str, Any] | None:
+        with self._lock:
+            w = self.workers.get(wid)
+            return copy.deepcopy(w) if w else None
 
     def list_workers(self) -> list[dict[str, Any]]:
         with self._lock:
@@ -493,11 +495,14 @@ class MemoryBackend:
     def metrics(self) -> dict[str, Any]:
         with self._lock:
             by_state: dict[str, int] = {}
+            depth = dict.fromkeys(range(PRIORITIES), 0)
             for j in self.jobs.values():
                 by_state[j.state] = by_state.get(j.state, 0) + 1
+                if j.state not in TERMINAL:
+                    depth[j.priority] += j.queued
             return {
                 "jobs_by_state": by_state,
-                "queue_depth": {p: len(q) for p, q in self.queues.items()},
+                "queue_depth": depth,
                 "workers": len(self.live_worker_ids(3 * self.config.lease_ms / 1e3)),
                 "counters": dict(self.counters),
             }
@@ -512,6 +517,3 @@ class MemoryBackend:
 
     def close(self) -> None:
         pass
-
-
-__all__ = ["MemoryBackend", "DEFAULT_PRIORITY"]

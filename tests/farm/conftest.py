@@ -49,6 +49,7 @@ class RedisServer:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
         self.aof, self.fsync = aof, fsync
+        self.extra: list[str] = []
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -71,6 +72,7 @@ class RedisServer:
         ]
         if self.aof:
             args += ["--appendonly", "yes", "--appendfsync", self.fsync]
+        args += self.extra
         self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
         import redis
 
@@ -92,6 +94,55 @@ class RedisServer:
         if self.proc and self.proc.poll() is None:
             self.proc.terminate()
             self.proc.wait(10)
+
+
+class RedisCluster3:
+    """A real 3-master Redis Cluster on free loopback ports (no replicas), for the tests."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.servers = [RedisServer(workdir / f"node{i}") for i in range(3)]
+        self.cli = shutil.which("redis-cli")
+        if self.cli is None:
+            pytest.skip("redis-cli is not installed")
+
+    @property
+    def url(self) -> str:
+        return self.servers[0].url
+
+    def start(self) -> RedisCluster3:
+        import redis
+
+        for s in self.servers:
+            s.extra = ["--cluster-enabled", "yes", "--cluster-config-file", "nodes.conf",
+                       "--cluster-node-timeout", "5000", "--appendonly", "no"]  # fmt: skip
+            s.start()
+        nodes = [f"127.0.0.1:{s.port}" for s in self.servers]
+        r = subprocess.run(
+            [self.cli, "--cluster", "create", *nodes, "--cluster-replicas", "0", "--cluster-yes"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        if r.returncode != 0:
+            raise RuntimeError("redis-cli --cluster create failed: " + r.stdout + r.stderr)
+        for s in self.servers:
+            c = redis.Redis(port=s.port, decode_responses=True)
+            for _ in range(200):
+                if c.cluster("info").get("cluster_state") == "ok":
+                    break
+                time.sleep(0.05)
+            else:
+                raise RuntimeError("the test cluster did not become ready")
+        return self
+
+    def stop(self) -> None:
+        for s in self.servers:
+            s.kill()
+
+
+@pytest.fixture(scope="session")
+def redis_cluster(tmp_path_factory):
+    c = RedisCluster3(tmp_path_factory.mktemp("cluster")).start()
+    yield c
+    c.stop()
 
 
 @pytest.fixture
@@ -119,11 +170,18 @@ def redis_ns():
     yield ns
     r = redis.Redis.from_url(SHARED_REDIS)
     keys = list(r.scan_iter(f"{ns}:*", count=1000))
+    keys += list(r.scan_iter("{" + ns + "}:*", count=1000))
     for i in range(0, len(keys), 500):
         r.delete(*keys[i : i + 500])
 
 
-@pytest.fixture(params=["memory", pytest.param("redis", marks=pytest.mark.redis)])
+@pytest.fixture(
+    params=[
+        "memory",
+        pytest.param("redis", marks=pytest.mark.redis),
+        pytest.param("cluster", marks=pytest.mark.redis),
+    ]
+)
 def make_backend(request):
     """A factory of backends sharing one store (several handles, as several processes)."""
     from mltfarm.services.queue.base import QueueConfig
@@ -139,8 +197,19 @@ def make_backend(request):
             return shared["b"]
 
         return make
+    from mltfarm.services.queue.redis_backend import RedisBackend
+
+    if request.param == "cluster":
+        cluster = request.getfixturevalue("redis_cluster")
+        ns_c = f"mltfarm-test-{uuid.uuid4().hex[:8]}"
+
+        def make_c(config: QueueConfig | None = None):
+            b = RedisBackend(cluster.url, namespace=ns_c, config=config or QueueConfig())
+            assert b.is_cluster
+            return b
+
+        return make_c
     ns = request.getfixturevalue("redis_ns")
-    from mltfarm.services.queue.redis_streams import RedisBackend
 
     def make_r(config: QueueConfig | None = None):
         return RedisBackend(SHARED_REDIS, namespace=ns, config=config or QueueConfig())

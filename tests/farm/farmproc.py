@@ -130,3 +130,46 @@ class Farm:
                 return v
             time.sleep(poll)
         raise AssertionError(f"timed out waiting for {what}")
+
+
+_REF: dict[str, bytes] = {}
+
+
+def reference(tmp_path_factory, kernel: str, scene: str, settings: dict) -> bytes:
+    """The EXR ``mltfarm render`` writes for the same job (the embedded local farm)."""
+    import json
+
+    from mltfarm.services.jobs import RenderParams
+    from mltfarm.services.local import render_local
+    from mltfarm.services.settings import FarmSettings
+
+    key = json.dumps([kernel, scene, settings], sort_keys=True)
+    if key not in _REF:
+        out = tmp_path_factory.mktemp("ref") / "ref.exr"
+        fs = FarmSettings(kernel_module=kernel, lease_seconds=5, idle_wait_seconds=0.5)
+        r = render_local(scene, RenderParams(**settings), out, workers=2, settings=fs)
+        _REF[key] = r.exr.read_bytes()
+    return _REF[key]
+
+
+def result_exr(farm: Farm, job_id: str) -> bytes:
+    r = httpx.get(f"{farm.api}/v1/jobs/{job_id}/result.exr",
+                  headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)  # fmt: skip
+    assert r.status_code == 200, r.text
+    return r.content
+
+
+def run_job(farm: Farm, scene: str, settings: dict, timeout: float = 120) -> tuple[dict, bytes]:
+    c = farm.client()
+    job = c.submit(scene, settings)
+    done = c.wait(job["id"], poll=0.2, timeout=timeout)
+    assert done["state"] == "done", done
+    return done, result_exr(farm, job["id"])
+
+
+def assert_merged_once(job: dict) -> None:
+    """The merger's own counts: every planned unit in the image once, none lost."""
+    m = job["merge"]
+    assert m is not None, job
+    n = job["progress"]["units_total"]
+    assert (m["units_folded"], m["folded_twice"], m["lost"]) == (n, 0, 0), m

@@ -342,7 +342,7 @@ def test_workers_metrics_and_bad_ids(client):
 
 
 def test_state_store_down_is_503_not_500(tmp_path):
-    from mltfarm.services.queue.redis_streams import RedisBackend
+    from mltfarm.services.queue.redis_backend import RedisBackend
 
     from .conftest import free_port
 

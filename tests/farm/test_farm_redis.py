@@ -13,40 +13,14 @@ import pytest
 import redis as redislib
 from mltfarm.api.client import ApiError
 from mltfarm.services.jobs import RenderParams
-from mltfarm.services.local import render_local
 from mltfarm.services.queue.base import ClaimedTask, QueueConfig
-from mltfarm.services.queue.redis_streams import RedisBackend
-from mltfarm.services.settings import FarmSettings
+from mltfarm.services.queue.redis_backend import RedisBackend
 
 from .conftest import FAKE, RedisServer
-from .farmproc import GRACE_SECONDS, TOKEN, Farm
+from .farmproc import GRACE_SECONDS, TOKEN, Farm, reference, run_job
 
 pytestmark = [pytest.mark.redis, pytest.mark.timeout(300)]
 REAL = "mltfarm.services.render.kernel"
-_REF: dict[str, bytes] = {}
-
-
-def reference(tmp_path_factory, kernel: str, scene: str, settings: dict) -> bytes:
-    """The EXR ``mltfarm render`` writes for the same job (the embedded local farm)."""
-    key = json.dumps([kernel, scene, settings], sort_keys=True)
-    if key not in _REF:
-        out = tmp_path_factory.mktemp("ref") / "ref.exr"
-        fs = FarmSettings(kernel_module=kernel, lease_seconds=5, idle_wait_seconds=0.5)
-        r = render_local(scene, RenderParams(**settings), out, workers=2, settings=fs)
-        _REF[key] = r.exr.read_bytes()
-    return _REF[key]
-
-
-def run_job(farm: Farm, scene: str, settings: dict, timeout: float = 120) -> tuple[dict, bytes]:
-    c = farm.client()
-    job = c.submit(scene, settings)
-    done = c.wait(job["id"], poll=0.2, timeout=timeout)
-    assert done["state"] == "done", done
-    r = httpx.get(
-        f"{farm.api}/v1/jobs/{job['id']}/result.exr", headers={"Authorization": f"Bearer {TOKEN}"}
-    )
-    assert r.status_code == 200
-    return done, r.content
 
 
 def busy_worker(farm: Farm, job_id: str) -> str | None:
@@ -292,7 +266,7 @@ def test_sigkill_a_worker_mid_task(fake_farm, tmp_path_factory):
     ).content
     assert exr == reference(tmp_path_factory, FAKE, "slow", SLOW)
     r = redislib.Redis.from_url(fake_farm.redis_url, decode_responses=True)
-    assert int(float(r.hget("mltfarm:metrics", "leases_expired") or 0)) >= 1
+    assert int(float(r.hget("{mltfarm}:metrics", "leases_expired") or 0)) >= 1
     fake_farm.start_worker(name)
 
 

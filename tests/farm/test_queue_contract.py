@@ -1,4 +1,4 @@
-"""The queue contract, run against the in-memory backend and Redis Streams alike."""
+"""The queue contract, run against the in-memory backend and Redis (single and cluster) alike."""
 
 from __future__ import annotations
 
@@ -247,7 +247,7 @@ def test_workers_registry_and_metrics(make_backend):
 
 @pytest.mark.redis
 def test_redis_backend_survives_losing_its_data(redis_server):
-    from mltfarm.services.queue.redis_streams import RedisBackend
+    from mltfarm.services.queue.redis_backend import RedisBackend
 
     rs = redis_server()
     b = RedisBackend(rs.url)
@@ -257,3 +257,71 @@ def test_redis_backend_survives_losing_its_data(redis_server):
     assert b.read_events("merger", "m", 10, 10) == []
     j = _job(b, n_units=1)
     assert _claim(b).job_id == j.id
+
+
+def test_same_priority_jobs_go_oldest_first_and_retries_stay_in_their_job(make_backend):
+    b = make_backend(QueueConfig(max_attempts=5, ban_after=10))
+    old, new = _job(b, n_units=2), _job(b, n_units=2)
+    t = _claim(b)
+    assert (t.job_id, t.tid) == (old.id, "u0")
+    assert b.fail(t, "boom") == Outcome.RETRY  # to the end of its own job's queue
+    got = [(x.job_id, x.tid) for x in (_claim(b) for _ in range(4))]
+    assert got == [(old.id, "u1"), (old.id, "u0"), (new.id, "u0"), (new.id, "u1")]
+
+
+def test_a_replaced_worker_hands_over_its_leases_at_once(make_backend):
+    b = make_backend(QueueConfig(lease_ms=60_000))
+    j = _job(b, n_units=2)
+    t = _claim(b, "w")
+    assert _claim(b, "other", slot=1).tid == "u1"
+    assert _claim(b, "other", slot=2) is None  # u0 is leased for a minute
+    assert b.expire_worker("nobody", [j.id]) == 0
+    assert b.expire_worker("w", [j.id]) == 1
+    t2 = _claim(b, "w", slot=3)  # the same id again: a new process, not banned
+    assert (t2.tid, t2.attempt) == ("u0", 2)
+    assert b.complete(t, "late", {}, 1.0) == Outcome.STALE
+    assert int(b.task_info(j.id, "u0")["failures"]) == 1
+    assert b.worker_failures(j.id).get("w", 0) == 0
+
+
+@pytest.mark.redis
+def test_the_dispatch_index_is_repaired_after_lost_effects(redis_ns):
+    """A client that died between a script and its effects: the job is queued but not in
+    the dispatch index, or over but still listed; the scheduler's repair puts it right."""
+    from mltfarm.services.queue.redis_backend import RedisBackend
+
+    from .conftest import SHARED_REDIS
+
+    b = RedisBackend(SHARED_REDIS, namespace=redis_ns)
+    j = _job(b, n_units=1)
+    b.r.zrem(b.k.ready, j.id)
+    assert _claim(b) is None
+    b.repair_index(j.id)
+    t = _claim(b)
+    assert t is not None and t.job_id == j.id
+    b.complete(t, "r", {}, 1.0)
+    b.transition(j.id, (JobState.RENDERING,), JobState.MERGING)
+    b.transition(j.id, (JobState.MERGING,), JobState.DONE)
+    b.r.sadd(b.k.active, j.id)
+    b.repair_index(j.id)
+    assert j.id not in b.active_job_ids()
+
+
+@pytest.mark.redis
+def test_every_key_of_a_job_is_in_its_hash_slot(redis_ns):
+    from mltfarm.services.queue.redis_backend import RedisBackend
+    from redis.crc import key_slot
+
+    from .conftest import SHARED_REDIS
+
+    b = RedisBackend(SHARED_REDIS, namespace=redis_ns)
+    j = _job(b, n_units=2, n_bootstrap=0)
+    t = _claim(b)
+    b.complete(t, "r", {"samples": 1}, 1.0)
+    keys = [k for k in b.r.scan_iter(f"{redis_ns}:*", count=1000)]
+    keys += [k for k in b.r.scan_iter("{" + redis_ns + "}:*", count=1000)]
+    job_keys = [k for k in keys if j.id in k]
+    assert len(job_keys) >= 5
+    assert {key_slot(k.encode()) for k in job_keys} == {key_slot(j.id.encode())}
+    farm = [k for k in keys if j.id not in k]
+    assert farm and {key_slot(k.encode()) for k in farm} == {key_slot(redis_ns.encode())}

@@ -260,7 +260,7 @@ def test_sigkill_the_worker_agent_mid_job_under_farm_up(tmp_path):
         )
         assert w["restarts"] == 1 and w["last_exit"] == "killed by SIGKILL"
         job = farm.wait(jid)
-        assert job["state"] == "done", job
+        assert job["state"] == "done", (job, farm.logpath.read_text()[-4000:])
         m = job["merge"]
         assert (m["units_folded"], m["folded_twice"], m["lost"]) == (10, 0, 0)
         exr = httpx.get(f"{farm.api}/v1/jobs/{jid}/result.exr", headers=farm.h).content

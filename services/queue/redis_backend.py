@@ -1,4 +1,10 @@
-"""The Redis Streams backend: consumer groups, leases, fencing and events (see redis_keys)."""
+"""The Redis backend: per-job queues and leases in one hash slot, fencing in Lua, and
+farm-wide events, dispatch index and counters (see :mod:`mltfarm.services.redis_keys`).
+
+Works on a single Redis and on Redis Cluster (detected, or ``MLTFARM_REDIS_CLUSTER``):
+every script touches one job's keys, passed as KEYS; what a script changes outside its
+job's slot comes back as effects (``fx``) that :meth:`RedisBackend._apply` writes next.
+"""
 
 from __future__ import annotations
 
@@ -9,73 +15,116 @@ from typing import Any
 
 import redis
 
-from ..jobs import TERMINAL, Job
+from ..jobs import PRIORITIES, TERMINAL, Job
 from ..redis_keys import (
     COMPONENT_TTL_SECONDS,
+    DOORBELL_MAXLEN,
     EVENT_GROUPS,
-    WORKER_GROUP,
     WORKER_TTL_SECONDS,
     Keys,
+    ready_score,
 )
 from . import lua
 from .base import ClaimedTask, Outcome, QueueConfig, component_key, seconds_bucket
 
+_ACTIVE_STATES = ("bootstrapping", "rendering")
+
+
+def connect(url: str, cluster: bool | None = None, decode: bool = True) -> Any:
+    """A client for ``url``: a RedisCluster when the server is a cluster node (None: ask
+    the server), else a plain one."""
+    kw: dict[str, Any] = dict(decode_responses=decode, socket_connect_timeout=5)
+    if cluster is None:
+        probe = redis.Redis.from_url(url, **kw)
+        try:
+            cluster = int(probe.info("cluster").get("cluster_enabled", 0)) == 1
+        finally:
+            probe.close()
+    if cluster:
+        return redis.RedisCluster.from_url(url, **kw)
+    return redis.Redis.from_url(url, health_check_interval=10, **kw)
+
 
 class RedisBackend:
     def __init__(
-        self, url: str, namespace: str = "mltfarm", config: QueueConfig | None = None
+        self,
+        url: str,
+        namespace: str = "mltfarm",
+        config: QueueConfig | None = None,
+        cluster: bool | None = None,
     ) -> None:
         self.url = url
-        self.r = redis.Redis.from_url(
-            url, decode_responses=True, socket_connect_timeout=5, health_check_interval=10
-        )
         self.k = Keys(namespace)
         self.config = config or QueueConfig()
-        self._s = {
-            name: self.r.register_script(getattr(lua, name))
-            for name in (
-                "CLAIM",
-                "HEARTBEAT",
-                "COMPLETE",
-                "FAIL",
-                "RELEASE",
-                "ENQUEUE",
-                "TRANSITION",
-                "CANCEL",
-                "DROP_QUEUED",
-                "REQUEUE_DONE",
-                "LOCK",
-                "UNLOCK",
-            )
-        }
+        self._cluster = cluster
+        self._r: Any = None
+        self._s: dict[str, Any] = {}
         self._groups_ready = False
         self._read_pending: set[tuple[str, str]] = set()
         self._waitaof: bool | None = None
 
     # -- plumbing ----------------------------------------------------------------------------
+    @property
+    def r(self) -> Any:
+        """The client, made on first use (the server may still be starting)."""
+        if self._r is None:
+            r = connect(self.url, self._cluster)
+            self._s = {n: r.register_script(src) for n, src in lua.SCRIPTS.items()}
+            self._r = r
+        return self._r
+
+    def _script(self, name: str) -> Any:
+        if self._r is None:
+            self.r  # noqa: B018 (connects and registers the scripts)
+        return self._s[name]
+
+    @property
+    def is_cluster(self) -> bool:
+        return isinstance(self.r, redis.RedisCluster)
+
     def ensure_groups(self) -> None:
-        for key, groups in [(s, (WORKER_GROUP,)) for s in self.k.streams] + [
-            (self.k.events, EVENT_GROUPS)
-        ]:
-            for g in groups:
-                try:
-                    self.r.xgroup_create(key, g, id="0", mkstream=True)
-                except redis.ResponseError as e:
-                    if "BUSYGROUP" not in str(e):
-                        raise
+        for g in EVENT_GROUPS:
+            try:
+                self.r.xgroup_create(self.k.events, g, id="0", mkstream=True)
+            except redis.ResponseError as e:
+                if "BUSYGROUP" not in str(e):
+                    raise
         self._groups_ready = True
 
-    def _run(self, name: str, keys: list[str], args: list[Any]) -> Any:
-        if not self._groups_ready:
-            self.ensure_groups()
-        argv = [self.k.ns, self.config.events_maxlen, *args]
-        try:
-            return self._s[name](keys=keys, args=argv)
-        except redis.ResponseError as e:
-            if "NOGROUP" not in str(e):
-                raise
-            self.ensure_groups()  # the server lost its data (no persistence): recreate
-            return self._s[name](keys=keys, args=argv)
+    def _job(self, name: str, job_id: str, args: list[Any]) -> dict[str, Any]:
+        """Run a job script; apply its effects; return its reply."""
+        out = json.loads(self._script(name)(keys=self.k.job_keys(job_id), args=args))
+        self._apply(job_id, out.get("fx") or {})
+        return out
+
+    def _apply(self, job_id: str, fx: dict[str, Any]) -> None:
+        """A script's effects outside its job's slot (all in the ``{ns}`` slot)."""
+        evs = fx.get("ev") or []
+        m, w = fx.get("m") or {}, fx.get("w") or {}
+        ready, terminal = fx.get("ready"), fx.get("terminal")
+        if not (evs or m or w or ready or terminal or fx.get("ring")):
+            return
+        p = self.r.pipeline(transaction=False)
+        for ev in evs:
+            p.xadd(self.k.events, {k: str(v) for k, v in ev.items()},
+                   maxlen=self.config.events_maxlen, approximate=True)  # fmt: skip
+        for name, v in m.items():
+            p.hincrbyfloat(self.k.metrics, name, v)
+        for wid, counts in w.items():
+            for name, v in counts.items():
+                p.hincrby(self.k.worker(wid), name, int(v))
+            p.expire(self.k.worker(wid), WORKER_TTL_SECONDS)
+        if terminal:
+            p.srem(self.k.active, job_id)
+            p.zrem(self.k.ready, job_id)
+        elif ready == "rem":
+            p.zrem(self.k.ready, job_id)
+        elif ready == "add":
+            score = ready_score(int(fx["priority"]), float(fx["created_at"]))
+            p.zadd(self.k.ready, {job_id: score})
+        if fx.get("ring"):
+            p.xadd(self.k.doorbell, {"r": "1"}, maxlen=DOORBELL_MAXLEN, approximate=True)
+        p.execute()
 
     def ping(self) -> bool:
         try:
@@ -84,13 +133,14 @@ class RedisBackend:
             return False
 
     def close(self) -> None:
-        self.r.close()
+        if self._r is not None:
+            self._r.close()
 
     def _durable(self) -> None:
         """With AOF on a 7.2+ server, wait until the last write is fsynced (WAITAOF)."""
         if self._waitaof is None:
             try:
-                info = self.r.info()
+                info = self.r.info() if not self.is_cluster else {}
                 ver = tuple(int(x) for x in str(info.get("redis_version", "0")).split(".")[:2])
                 self._waitaof = ver >= (7, 2) and int(info.get("aof_enabled", 0)) == 1
             except redis.RedisError:
@@ -103,17 +153,17 @@ class RedisBackend:
     def create_job(self, job: Job, plan: dict[str, Any]) -> None:
         if not self._groups_ready:
             self.ensure_groups()
+        # the job's own keys first: a crash before the listing leaves an invisible orphan,
+        # never a listed job without a record
         p = self.r.pipeline(transaction=True)
         p.hset(self.k.job(job.id), mapping=job.to_fields())
         p.set(self.k.plan(job.id), json.dumps(plan))
+        p.execute()
+        p = self.r.pipeline(transaction=True)
         p.zadd(self.k.jobs, {job.id: job.created_at})
         p.sadd(self.k.active, job.id)
-        p.xadd(
-            self.k.events,
-            {"type": "created", "job": job.id},
-            maxlen=self.config.events_maxlen,
-            approximate=True,
-        )
+        p.xadd(self.k.events, {"type": "created", "job": job.id},
+               maxlen=self.config.events_maxlen, approximate=True)  # fmt: skip
         p.execute()
         self._durable()
 
@@ -127,30 +177,32 @@ class RedisBackend:
 
     def list_jobs(self, limit: int = 100, offset: int = 0) -> list[Job]:
         ids = self.r.zrevrange(self.k.jobs, offset, offset + limit - 1)
+        return [j for j in self._jobs(ids) if j is not None]
+
+    def _jobs(self, ids: list[str]) -> list[Job | None]:
         p = self.r.pipeline(transaction=False)
         for i in ids:
             p.hgetall(self.k.job(i))
-        return [Job.from_fields(f) for f in p.execute() if f]
+        return [Job.from_fields(f) if f else None for f in p.execute()]
 
     def active_job_ids(self) -> list[str]:
         return sorted(self.r.smembers(self.k.active))
 
     def transition(self, job_id, expect, new, fields=None) -> bool:
-        args = [job_id, ",".join(str(e) for e in expect), str(new)]
+        args = [",".join(str(e) for e in expect), str(new)]
         for k, v in (fields or {}).items():
             args += [k, _fmt(v)]
-        return bool(self._run("TRANSITION", [], args))
+        return bool(self._job("transition", job_id, args)["r"])
 
     def update_job(self, job_id: str, fields: dict[str, Any]) -> None:
         if self.r.exists(self.k.job(job_id)):
             self.r.hset(self.k.job(job_id), mapping={k: _fmt(v) for k, v in fields.items()})
 
     def fail_job(self, job_id: str, error: str) -> bool:
-        return self._run("CANCEL", [], [job_id, error, "failed"]) == "failed"
+        return self._job("cancel", job_id, [error, "failed"])["r"] == "failed"
 
     def cancel_job(self, job_id: str) -> str | None:
-        r = self._run("CANCEL", [], [job_id, "", "canceled"])
-        return r or None
+        return self._job("cancel", job_id, ["", "canceled"])["r"] or None
 
     def delete_job(self, job_id: str) -> bool:
         job = self.get_job(job_id)
@@ -158,111 +210,112 @@ class RedisBackend:
             return False
         if job.state not in TERMINAL:
             self.cancel_job(job_id)
-            job = self.get_job(job_id) or job
-        keys = [
-            self.k.job(job_id),
-            self.k.plan(job_id),
-            self.k.done(job_id, "b"),
-            self.k.done(job_id, "u"),
-            self.k.wfail(job_id),
-        ]
-        tids = [f"b{i}" for i in range(job.n_bootstrap)] + [f"u{i}" for i in range(job.n_units)]
-        if job.n_bootstrap:
-            tids.append("n0")
-        for t in tids:
-            keys += [self.k.task(job_id, t), self.k.lease(job_id, t)]
         p = self.r.pipeline(transaction=True)
-        for i in range(0, len(keys), 500):
-            p.delete(*keys[i : i + 500])
+        p.delete(*self.k.job_keys(job_id), self.k.plan(job_id))
+        p.execute()
+        p = self.r.pipeline(transaction=True)
         p.zrem(self.k.jobs, job_id)
         p.srem(self.k.active, job_id)
-        p.xadd(
-            self.k.events,
-            {"type": "deleted", "job": job_id},
-            maxlen=self.config.events_maxlen,
-            approximate=True,
-        )
+        p.zrem(self.k.ready, job_id)
+        p.xadd(self.k.events, {"type": "deleted", "job": job_id},
+               maxlen=self.config.events_maxlen, approximate=True)  # fmt: skip
         p.execute()
         return True
+
+    def repair_index(self, job_id: str) -> None:
+        """Put the farm-wide index right for one job (after a crash between a script and
+        its effects): finished jobs leave the active set and the dispatch index, a job with
+        queued or running tasks is back in the dispatch index."""
+        f = self.r.hmget(self.k.job(job_id), ["state", "queued", "running", "priority",
+                                              "created_at"])  # fmt: skip
+        state = f[0]
+        if state is None or state in TERMINAL:
+            p = self.r.pipeline(transaction=True)
+            p.srem(self.k.active, job_id)
+            p.zrem(self.k.ready, job_id)
+            p.execute()
+        elif state in _ACTIVE_STATES and (int(f[1] or 0) > 0 or int(f[2] or 0) > 0):
+            score = ready_score(int(f[3] or 5), float(f[4] or 0))
+            self.r.zadd(self.k.ready, {job_id: score}, nx=True)
 
     # -- tasks ---------------------------------------------------------------------------------
     def enqueue(self, job_id: str, kind: str, indices: list[int], costs: list[float]) -> int:
         total = 0
         for i in range(0, len(indices), 1000):
-            args: list[Any] = [job_id, kind]
+            args: list[Any] = [kind]
             for idx, c in zip(indices[i : i + 1000], costs[i : i + 1000], strict=True):
                 args += [int(idx), repr(float(c))]
-            n = int(self._run("ENQUEUE", [], args))
+            n = int(self._job("enqueue", job_id, args)["r"])
             if n < 0:
                 return n
             total += n
         return total
 
     def task_info(self, job_id: str, tid: str) -> dict[str, str]:
-        return self.r.hgetall(self.k.task(job_id, tid))
+        v = self.r.hget(self.k.tasks(job_id), tid)
+        if not v:
+            return {}
+        t = json.loads(v)
+        t.setdefault("kind", tid[0])
+        return {k: str(x) for k, x in t.items()}
 
     def done_indices(self, job_id: str, kind: str) -> list[int]:
         return sorted(int(x) for x in self.r.smembers(self.k.done(job_id, kind)))
 
     def drop_queued(self, job_id: str, kind: str, keep_one: bool = False) -> int:
-        return int(self._run("DROP_QUEUED", [], [job_id, kind, "1" if keep_one else "0"]))
+        return int(self._job("drop_queued", job_id, [kind, "1" if keep_one else "0"])["r"])
 
     def requeue_done(self, job_id: str, tid: str, reason: str) -> bool:
-        return bool(self._run("REQUEUE_DONE", [], [job_id, tid, reason]))
+        return bool(self._job("requeue_done", job_id, [tid, reason])["r"])
 
     # -- worker side ---------------------------------------------------------------------------
     def claim(self, worker: str, consumer: str, reclaim: bool = True) -> ClaimedTask | str:
+        """The next task of the most urgent, oldest job that has one, else a doorbell token
+        for :meth:`wait_for_work` (read first, so a ring during the scan still wakes us)."""
         c = self.config
-        r = self._run(
-            "CLAIM",
-            [*self.k.streams, self.k.doorbell],
-            [consumer, worker, c.lease_ms, "1" if reclaim else "0", c.max_attempts, c.ban_after],
-        )
-        if isinstance(r, list):
-            j, tid, attempt, eid, stream = r
-            return ClaimedTask(j, tid, int(attempt), consumer, worker, eid, stream)
-        return str(r)
+        last = self.r.xrevrange(self.k.doorbell, "+", "-", count=1)
+        token = last[0][0] if last else "0-0"
+        args = [consumer, worker, c.lease_ms, "1" if reclaim else "0", c.max_attempts,
+                c.ban_after]  # fmt: skip
+        start = 0
+        while True:
+            ids = self.r.zrange(self.k.ready, start, start + 99)
+            for job_id in ids:
+                out = self._job("claim", job_id, args)
+                if out["r"] == "OK":
+                    return ClaimedTask(job_id, out["tid"], int(out["attempt"]), consumer, worker)
+            if len(ids) < 100:
+                return token
+            start += 100
 
     def wait_for_work(self, token: str, timeout: float) -> None:
         self.r.xread({self.k.doorbell: token or "0-0"}, count=1, block=max(1, int(timeout * 1e3)))
 
     def heartbeat(self, t: ClaimedTask) -> Outcome:
-        r = self._run(
-            "HEARTBEAT", [], [t.job_id, t.tid, t.consumer, t.attempt, self.config.lease_ms]
-        )
-        return Outcome(r)
+        args = [t.tid, t.attempt, self.config.lease_ms]
+        return Outcome(self._job("heartbeat", t.job_id, args)["r"])
 
     def complete(self, t, result, counts, seconds, extra=None) -> Outcome:
-        args: list[Any] = [
-            t.job_id,
-            t.tid,
-            t.attempt,
-            result,
-            repr(float(seconds)),
-            t.worker,
-            seconds_bucket(seconds),
-            len(counts),
-        ]
+        args: list[Any] = [t.tid, t.attempt, result, repr(float(seconds)), t.worker,
+                           seconds_bucket(seconds), len(counts)]  # fmt: skip
         for k, v in counts.items():
             args += [k, repr(float(v))]
         for k, v in (extra or {}).items():
             args += [k, str(v)]
-        return Outcome(self._run("COMPLETE", [], args))
+        return Outcome(self._job("complete", t.job_id, args)["r"])
 
     def fail(self, t: ClaimedTask, error: str, fatal: bool = False) -> Outcome:
-        args = [
-            t.job_id,
-            t.tid,
-            t.attempt,
-            t.worker,
-            error[:2000],
-            "1" if fatal else "0",
-            self.config.max_attempts,
-        ]
-        return Outcome(self._run("FAIL", [], args))
+        args = [t.tid, t.attempt, t.worker, error[:2000], "1" if fatal else "0",
+                self.config.max_attempts]  # fmt: skip
+        return Outcome(self._job("fail", t.job_id, args)["r"])
 
     def release(self, t: ClaimedTask) -> Outcome:
-        return Outcome(self._run("RELEASE", [], [t.job_id, t.tid, t.attempt]))
+        return Outcome(self._job("release", t.job_id, [t.tid, t.attempt])["r"])
+
+    def expire_worker(self, wid: str, job_ids: list[str]) -> int:
+        """End the leases a dead worker process (id ``wid``) held in these jobs now."""
+        args = [wid, self.config.max_attempts]
+        return sum(int(self._job("expire_worker", j, args)["r"]) for j in job_ids)
 
     def worker_heartbeat(self, info: dict[str, Any]) -> None:
         wid = info["id"]
@@ -284,6 +337,10 @@ class RedisBackend:
         p.hset(self.k.worker(wid), mapping={"state": "stopped", "current": "[]"})
         p.zadd(self.k.workers, {wid: time.time()})
         p.execute()
+
+    def worker_record(self, wid: str) -> dict[str, Any] | None:
+        f = self.r.hgetall(self.k.worker(wid))
+        return _worker_record(f) if f else None
 
     def list_workers(self) -> list[dict[str, Any]]:
         self.r.zremrangebyscore(self.k.workers, 0, time.time() - WORKER_TTL_SECONDS)
@@ -308,10 +365,8 @@ class RedisBackend:
     # -- components ------------------------------------------------------------------------------
     def report_components(self, records: list[dict[str, Any]]) -> None:
         if records:
-            self.r.hset(
-                self.k.components,
-                mapping={component_key(r): json.dumps(r) for r in records},
-            )
+            self.r.hset(self.k.components,
+                        mapping={component_key(r): json.dumps(r) for r in records})  # fmt: skip
 
     def remove_components(self, supervisor: str) -> None:
         names = [f for f in self.r.hkeys(self.k.components) if f.startswith(supervisor + "/")]
@@ -342,17 +397,12 @@ class RedisBackend:
         if (group, consumer) not in self._read_pending:
             start = "0"  # first read after a (re)start: my own unacknowledged events
         try:
-            r = self.r.xreadgroup(
-                group,
-                consumer,
-                {self.k.events: start},
-                count=count,
-                block=None if start == "0" else block_ms,
-            )
+            r = self.r.xreadgroup(group, consumer, {self.k.events: start}, count=count,
+                                  block=None if start == "0" else block_ms)  # fmt: skip
         except redis.ResponseError as e:
             if "NOGROUP" not in str(e):
                 raise
-            self.ensure_groups()
+            self.ensure_groups()  # the server lost its data (no persistence): recreate
             return []
         out = [(eid, f) for _, entries in (r or []) for eid, f in entries if f]
         if start == "0" and len(out) < count:
@@ -364,10 +414,10 @@ class RedisBackend:
             self.r.xack(self.k.events, group, *ids)
 
     def acquire_lock(self, name: str, owner: str, ttl_ms: int) -> bool:
-        return bool(self._s["LOCK"](keys=[self.k.lock(name)], args=[owner, int(ttl_ms)]))
+        return bool(self._script("lock")(keys=[self.k.lock(name)], args=[owner, int(ttl_ms)]))
 
     def release_lock(self, name: str, owner: str) -> None:
-        self._s["UNLOCK"](keys=[self.k.lock(name)], args=[owner])
+        self._script("unlock")(keys=[self.k.lock(name)], args=[owner])
 
     def incr_metrics(self, values: dict[str, float]) -> None:
         p = self.r.pipeline(transaction=False)
@@ -376,23 +426,14 @@ class RedisBackend:
         p.execute()
 
     def metrics(self) -> dict[str, Any]:
-        ids = self.r.zrevrange(self.k.jobs, 0, 9999)
-        p = self.r.pipeline(transaction=False)
-        for i in ids:
-            p.hget(self.k.job(i), "state")
         by_state: dict[str, int] = {}
-        for s in p.execute():
-            if s:
-                by_state[s] = by_state.get(s, 0) + 1
-        depth: dict[int, int] = {}
-        for key in self.k.streams:
-            prio = int(key.rsplit(":", 1)[1])
-            try:
-                n = self.r.xlen(key)
-                pend = self.r.xpending(key, WORKER_GROUP)
-                depth[prio] = max(0, int(n) - int(pend.get("pending", 0) or 0))
-            except redis.ResponseError:
-                depth[prio] = 0
+        depth = dict.fromkeys(range(PRIORITIES), 0)
+        for j in self._jobs(self.r.zrevrange(self.k.jobs, 0, 9999)):
+            if j is None:
+                continue
+            by_state[j.state] = by_state.get(j.state, 0) + 1
+            if j.state not in TERMINAL:
+                depth[j.priority] = depth.get(j.priority, 0) + max(0, j.queued)
         return {
             "jobs_by_state": by_state,
             "queue_depth": depth,
