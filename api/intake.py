@@ -88,7 +88,8 @@ class Intake:
         except ValidationError as e:
             raise InputError(422, f"invalid scene: {validation_message(e)}") from e
         except Exception as e:  # SceneError, OSError (missing mesh), ValueError, parse errors
-            msg = " ".join(str(e).replace(str(self.storage.root), "").split()) or type(e).__name__
+            root = str(self.storage.root or self.storage.source_root())
+            msg = " ".join(str(e).replace(root, "").split()) or type(e).__name__
             raise InputError(422, f"invalid scene: {msg[:1000]}") from e
 
     def submit(self, params: JobSettings, source: dict[str, Any]) -> tuple[Any, dict]:
@@ -117,6 +118,8 @@ class Intake:
         except BaseException:
             self.storage.delete_job(job_id)
             raise
+        finally:
+            self.storage.drop_source(job_id)  # scratch copy, unless the store keeps it
 
     def _scene(self, job_id: str, source: dict[str, Any]):
         if "name" in source:

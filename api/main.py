@@ -70,7 +70,7 @@ def create_app(settings: FarmSettings | None = None, backend=None) -> FastAPI:
     app = FastAPI(title="mltfarm", version=mltfarm.__version__, description=DESCRIPTION)
     app.state.settings = fs
     app.state.backend = backend or backend_for(fs)
-    app.state.storage = Storage(fs.storage_dir)
+    app.state.storage = Storage.from_settings(fs)
     app.state.kernel = None
     app.include_router(health.router)
     app.include_router(jobs.router)

@@ -1,7 +1,7 @@
 """Farm benchmarks (loopback only, bounded): overhead, scaling, merge load, API load.
 
     python -m mltfarm.services.bench_farm all          # everything, prints JSON at the end
-    python -m mltfarm.services.bench_farm merge --results 2000
+    python -m mltfarm.services.bench_farm merge --results 2000 [--store redis] [--films pt]
     python -m mltfarm.services.bench_farm api --clients 100 --seconds 30
     python -m mltfarm.services.bench_farm overhead --spp 96 --width 400 --height 250
     python -m mltfarm.services.bench_farm scaling --spp 48 --width 400 --height 250
@@ -170,34 +170,88 @@ def _vm_hwm(pid: int) -> int:
     return 0
 
 
+def _films(a, w: int, h: int) -> list:
+    """8 unit films: random floats (the worst case for compression), or real ones (``--films
+    pt``: units of a cornell pt render at this resolution, 8 spp)."""
+    import numpy as np
+    from mltfarm.services.render import kernel
+
+    if a.films == "random":
+        rng = np.random.default_rng(0)
+        return [rng.random((h, w, 3)) for _ in range(8)]
+    scene = kernel.load_job_scene("cornell")
+    s = kernel.RenderSettings.from_dict({"integrator": "pt", "spp": 8, "width": w,
+                                         "height": h, "seed": 1})  # fmt: skip
+    return [kernel.run_unit(scene, s, u, None).film for u in range(min(8, a.real_units))]
+
+
+class _Producer:
+    """Puts a unit's result where a worker would, without the worker's traffic: a hard link
+    (file store) or a server-side COPY (Redis store) of one of 8 prepared results."""
+
+    def __init__(self, st, job_id: str, blobs: list[bytes]) -> None:
+        self.st, self.job_id = st, job_id
+        self.redis = st.root is None
+        self.src = [st.write_bytes(f"jobs/{job_id}/bench/blob{k}.bin", d)
+                    for k, d in enumerate(blobs)]  # fmt: skip
+
+    def put(self, k: int, rel: str) -> None:
+        src = self.src[k % len(self.src)]
+        if self.redis:
+            b = self.st.blobs
+            b.r.copy(b.key(src), b.key(rel))
+            b.r.sadd(b.index(rel), rel)
+        else:
+            dst = self.st.path(rel)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.link(self.st.path(src), dst)
+
+    def waiting(self) -> int:
+        """Unit results written and not yet folded and deleted by the merger."""
+        if self.redis:
+            b = self.st.blobs
+            return int(b.r.scard(b.index(f"jobs/{self.job_id}/units/"))) - len(self.src) - 3
+        d = self.st.path(f"jobs/{self.job_id}/units")
+        return len(os.listdir(d)) if d.exists() else 0
+
+    def stored_bytes(self) -> int:
+        """What one result costs in the store (and so on the network, each way)."""
+        if not self.redis:
+            return self.st.path(self.src[0]).stat().st_size
+        b = self.st.blobs
+        h = b.r.hgetall(b.key(self.src[0]))
+        return sum(len(v) for k, v in h.items() if k != b"meta")
+
+
 def bench_merge(a) -> dict:
-    """Synthetic unit results through Redis to one merger process."""
+    """Unit results into the result store as fast as the merger takes them, in windows of 32
+    out of order (as parallel workers finish), through one merger process."""
     import numpy as np
     from mltfarm.services.jobs import JobState, RenderParams, make_job
     from mltfarm.services.queue.base import ClaimedTask, QueueConfig
     from mltfarm.services.queue.redis_backend import RedisBackend
     from mltfarm.services.render import imageio, kernel
+    from mltfarm.services.settings import FarmSettings
     from mltfarm.services.storage import Storage, encode_result
 
     n, w, h = a.results, a.width, a.height
-    with farm(MLTFARM_CHECKPOINT_INTERVAL_SECONDS="1", MLTFARM_PREVIEW_INTERVAL_SECONDS="2") as f:
-        st = Storage(f.tmp / "results")
-        b = RedisBackend(f.url, config=QueueConfig(lease_ms=60_000))
+    env = {"MLTFARM_CHECKPOINT_INTERVAL_SECONDS": "1", "MLTFARM_PREVIEW_INTERVAL_SECONDS": "2",
+           "MLTFARM_RESULT_STORE": a.store}  # fmt: skip
+    films = _films(a, w, h)
+    with farm(**env) as f:
+        st = Storage.from_settings(FarmSettings(redis_url=f.url, result_store=a.store,
+                                                storage_dir=f.tmp / "results"))  # fmt: skip
+        b = RedisBackend(f.url, config=QueueConfig(lease_ms=600_000))
         scene = kernel.load_job_scene("cornell")
         params = RenderParams(spp=1, width=w, height=h)
         s = kernel.RenderSettings.from_dict(params.to_settings_dict())
         st.save_scene(scene)
-        plan = kernel.Plan([], n, [1.0] * n)
-        job, rec = make_job(scene, s, plan, params, 5, "merge-bench")
+        job, rec = make_job(scene, s, kernel.Plan([], n, [1.0] * n), params, 5, "merge-bench")
         b.create_job(job, rec)
         b.transition(job.id, (JobState.QUEUED,), JobState.RENDERING, {"started_at": time.time()})
         b.enqueue(job.id, "u", list(range(n)), [1.0] * n)
-        rng = np.random.default_rng(0)
-        films = [rng.random((h, w, 3)) for _ in range(8)]
-        blobs = [encode_result(kernel.UnitResult(film=fl, counts={"samples": 1.0})) for fl in films]
-        blob_files = []
-        for k, data in enumerate(blobs):
-            blob_files.append(st.path(st.write_bytes(f"bench/blob{k}.bin", data)))
+        results = [kernel.UnitResult(film=fl, counts={"samples": 1.0}) for fl in films]
+        prod = _Producer(st, job.id, [encode_result(r) for r in results])
         merger = f.start("merger")
         time.sleep(2.0)
         claimed: list[ClaimedTask] = []
@@ -205,22 +259,19 @@ def bench_merge(a) -> dict:
             claimed.append(t)
         by_index = {t.index: t for t in claimed}
         order = list(range(n))
-        for i in range(0, n, 32):  # out of order within windows, as parallel workers finish
+        for i in range(0, n, 32):
             win = order[i : i + 32]
             random.Random(i).shuffle(win)
             order[i : i + 32] = win
-        units_dir = st.path(f"jobs/{job.id}/units")
         peak = 0
         t0 = time.perf_counter()
         for k, i in enumerate(order):
-            while units_dir.exists() and len(os.listdir(units_dir)) > a.backlog:
+            while prod.waiting() > a.backlog:
                 peak = max(peak, _vm_hwm(merger.pid))
-                time.sleep(0.01)
+                time.sleep(0.005)
             t = by_index[i]
             rel = st.task_result_rel(job.id, t.tid, t.attempt)
-            dst = st.path(rel)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            os.link(blob_files[i % 8], dst)  # what a worker writes, without the disk traffic
+            prod.put(i, rel)
             b.complete(t, rel, {"samples": 1.0}, 0.01)
             if k % 50 == 0:
                 peak = max(peak, _vm_hwm(merger.pid))
@@ -231,27 +282,29 @@ def bench_merge(a) -> dict:
             time.sleep(0.05)
         wall = time.perf_counter() - t0
         peak = max(peak, _vm_hwm(merger.pid))
-        img, meta = imageio.read_exr(st.path(j.result_exr))
-        total = None
-        for i in range(n):
-            r = kernel.UnitResult(film=films[i % 8], counts={"samples": 1.0})
-            total = kernel.merge_films([r]) if total is None else total
-            if i:
-                total.film += r.film
-                total.counts["samples"] += 1.0
+        with st.as_file(j.result_exr) as p:
+            img, meta = imageio.read_exr(p)
+        total = kernel.merge_films([results[0]])
+        for i in range(1, n):
+            total.film += results[i % len(results)].film
+        total.counts["samples"] = float(n)
         expect, _ = kernel.assemble(scene, s, total, None, n)
         m = b.metrics()["counters"]
-        exact = bool(np.array_equal(img.view(np.uint32), expect.view(np.uint32)))
+        raw = films[0].nbytes
+        stored = prod.stored_bytes()
         return {
-            "results": n, "resolution": f"{w}x{h}", "wall_seconds": wall,
-            "producer_seconds": produced, "results_per_second_wall": n / wall,
+            "store": a.store, "films": a.films, "results": n, "resolution": f"{w}x{h}",
+            "film_bytes_float64": raw, "bytes_per_film_stored": stored,
+            "network_bytes_per_film": stored if a.store == "redis" else raw,
+            "ratio": stored / raw, "wall_seconds": wall, "producer_seconds": produced,
+            "results_per_second_wall": n / wall,
             "results_per_second_busy": m.get("merged_results", 0) / max(m.get("merge_seconds",
                                                                               0), 1e-9),
-            "merger_peak_rss_mb": peak / 2**20, "samples_in_exr": meta.get("samples"),
-            "bitwise_equal_to_canonical_sum": exact,
-            "lost": 0 if exact and meta.get("samples") == n else "see samples_in_exr",
-            "duplicated": 0 if exact and meta.get("samples") == n else "see samples_in_exr",
-            "target": ">= 100 results/s, 0 lost, 0 duplicated",
+            "merger_peak_rss_mb": peak / 2**20, "backlog": a.backlog,
+            "bitwise_equal_to_canonical_sum": bool(np.array_equal(img.view(np.uint32),
+                                                                  expect.view(np.uint32))),
+            "merge_units": j.merge_units, "merge_twice": j.merge_twice,
+            "merge_lost": j.merge_lost, "target": ">= 150 results/s, constant merger memory",
         }  # fmt: skip
 
 
@@ -311,7 +364,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width", type=int, default=None)
     ap.add_argument("--height", type=int, default=None)
     ap.add_argument("--results", type=int, default=2000)
-    ap.add_argument("--backlog", type=int, default=256, help="max unit files waiting (merge)")
+    ap.add_argument("--backlog", type=int, default=64, help="max unit results waiting (merge)")
+    ap.add_argument("--store", choices=["file", "redis"], default="file", help="result store")
+    ap.add_argument(
+        "--films",
+        choices=["random", "pt"],
+        default="random",
+        help="merge: random floats, or real pt unit films of cornell",
+    )
+    ap.add_argument("--real-units", type=int, default=2, help="--films pt: units to render")
     ap.add_argument("--clients", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--json", help="also write the results here")

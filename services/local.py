@@ -102,8 +102,8 @@ def render_local(
             raise RuntimeError(j.error or f"job {j.state}")
         exr = out.with_suffix(".exr")
         png = out.with_suffix(".png")
-        shutil.move(str(storage.path(j.result_exr)), exr)
-        shutil.move(str(storage.path(j.result_png)), png)
+        storage.export(j.result_exr, exr)
+        storage.export(j.result_png, png)
         return LocalResult(j, exr, png, time.perf_counter() - t0, dict(j.counts))
     finally:
         agent.hard_stop()

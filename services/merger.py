@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from .jobs import JobState
+from .prefetch import Prefetcher
 from .queue.base import TRANSIENT, Backend
 from .settings import FarmSettings, load_kernel
 from .storage import Storage, decode_result, encode_result
@@ -54,6 +55,7 @@ class JobMerge:
     seen: set[int] = field(default_factory=set)
     cache: dict[int, Any] = field(default_factory=dict)
     cache_bytes: int = 0
+    paths: dict[int, str] = field(default_factory=dict)  # results seen but not read yet
     dirty: bool = False
     ckpt_k: int = 0
     last_preview: float = 0.0
@@ -69,7 +71,7 @@ class Merger:
         self.backend = backend
         self.settings = settings
         self.kernel = kernel or load_kernel(settings.kernel_module)
-        self.storage = Storage(settings.storage_dir)
+        self.storage = Storage.from_settings(settings)
         self.jobs: dict[str, JobMerge] = {}
         self._scenes: dict[str, Any] = {}
         # a stable consumer name: a restarted merger re-reads its own unacknowledged events
@@ -79,6 +81,15 @@ class Merger:
         self.merge_seconds = 0.0
         self.duplicates = 0
         self._flushed = (0, 0.0)
+        self.prefetch = Prefetcher(self._read)
+
+    def _drop(self, job_id: str | None) -> None:
+        """Forget a job's merge state (None: every job's); it is rebuilt from the store."""
+        if job_id is None:
+            self.jobs.clear()
+        else:
+            self.jobs.pop(job_id, None)
+        self.prefetch.forget(job_id)
 
     # -- loading ----------------------------------------------------------------------------------
     def _scene(self, h: str):
@@ -88,15 +99,22 @@ class Merger:
             self._scenes[h] = self.storage.load_scene(h)
         return self._scenes[h]
 
+    def _read(self, job_id: str, idx: int, path: str | None):
+        """One unit result from the store (also run by the prefetch threads)."""
+        path = path or self.backend.task_info(job_id, f"u{idx}").get("result", "")
+        return decode_result(self.kernel, self.storage.read_bytes(path))
+
     def _load(self, js: JobMerge, idx: int, path: str | None = None):
         if idx in js.cache:
             r = js.cache.pop(idx)
             js.cache_bytes -= r.film.nbytes
             return r
         tid = f"u{idx}"
-        path = path or self.backend.task_info(js.job_id, tid).get("result", "")
+        fut = self.prefetch.take(js.job_id, idx)
         try:
-            return decode_result(self.kernel, self.storage.read_bytes(path))
+            if fut is not None:
+                return fut.result()
+            return self._read(js.job_id, idx, path or js.paths.get(idx))
         except (OSError, ValueError) as e:
             log.error("job %s: result of %s unreadable (%s); running it again", js.job_id, tid, e)
             self.backend.requeue_done(js.job_id, tid, f"result file lost: {e}")
@@ -158,6 +176,16 @@ class Merger:
             js.duplicates += 1
             return
         t0 = time.perf_counter()
+        if idx != js.prefix_k and self.storage.root is None:
+            # Redis store: an early result waits there, and is read once, at its turn
+            # (constant merger memory; a cache would only hold what was read twice)
+            js.seen.add(idx)
+            js.paths[idx] = path or ""
+            self._ahead(js)
+            js.dirty = True
+            self.merged += 1
+            self.merge_seconds += time.perf_counter() - t0
+            return
         r = self._load(js, idx, path)
         if r is None:
             return
@@ -168,6 +196,7 @@ class Merger:
             js.cache[idx] = r
             js.cache_bytes += r.film.nbytes
         self._advance(js)
+        self._ahead(js)
         js.dirty = True
         self.merged += 1
         self.merge_seconds += time.perf_counter() - t0
@@ -192,10 +221,18 @@ class Merger:
 
     def _advance(self, js: JobMerge) -> None:
         while js.prefix_k in js.seen:
+            self._ahead(js, start=js.prefix_k + 1)
             r = self._load(js, js.prefix_k)
             if r is None:
                 return
             self._fold_unit(js, js.prefix_k, r)
+
+    def _ahead(self, js: JobMerge, start: int | None = None) -> None:
+        """Start reading the next results the fold will need (seen, not yet in memory)."""
+        k = js.prefix_k if start is None else start
+        for i in range(k, k + self.prefetch.depth):
+            if i in js.seen and i not in js.cache:
+                self.prefetch.want(js.job_id, i, js.paths.get(i) or None)
 
     def checkpoint(self, js: JobMerge) -> None:
         if js.prefix is None or js.prefix_k == js.ckpt_k:
@@ -281,7 +318,7 @@ class Merger:
         ok = self.backend.transition(job_id, (JobState.MERGING,), JobState.DONE, out)
         if ok and not self.settings.keep_unit_results:
             self.storage.cleanup_intermediates(job_id)
-        self.jobs.pop(job_id, None)
+        self._drop(job_id)
         log.info("job %s: done (%d units) -> %s", job_id, len(done), out["result_exr"])
         return ok
 
@@ -307,13 +344,13 @@ class Merger:
         elif typ in ("canceled", "deleted") or (
             typ == "state" and ev.get("state") in (JobState.FAILED, JobState.CANCELED)
         ):
-            self.jobs.pop(job_id, None)
+            self._drop(job_id)
 
     def tick(self) -> None:
         active = set(self.backend.active_job_ids())
         for j in list(self.jobs):
             if j not in active:
-                self.jobs.pop(j, None)
+                self._drop(j)
         for j in sorted(active):
             job = self.backend.get_job(j)
             if job is None:
@@ -342,7 +379,7 @@ class Merger:
                 raise
             except Exception:
                 log.exception("merger: event %s failed", ev)
-                self.jobs.pop(ev.get("job", ""), None)  # rebuilt from the store next time
+                self._drop(ev.get("job", ""))  # rebuilt from the store next time
         self.backend.ack_events("merger", [eid for eid, _ in events])
         return len(events)
 
@@ -357,7 +394,7 @@ class Merger:
                 if not self.backend.acquire_lock("merger", self.owner, ttl):
                     if have_lock:
                         log.warning("merger lock lost; standing by")
-                        self.jobs.clear()
+                        self._drop(None)
                     have_lock = False
                     stop.wait(min(1.0, ttl / 3000))
                     continue
@@ -370,7 +407,7 @@ class Merger:
                     self.tick()
             except TRANSIENT as e:
                 log.warning("merger: state store unreachable (%s); retrying", e)
-                self.jobs.clear()
+                self._drop(None)
                 stop.wait(1.0)
             except Exception:
                 log.exception("merger loop error")

@@ -9,6 +9,7 @@ import importlib
 from functools import lru_cache
 from pathlib import Path
 from types import ModuleType
+from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -24,6 +25,8 @@ class FarmSettings(BaseSettings):
     redis_cluster: bool | None = Field(None, description="None: ask the server")
     namespace: str = Field("mltfarm", pattern=r"^[A-Za-z0-9_.-]{1,40}$")
     storage_dir: Path = Path("farm-data")
+    # where results go: a folder (shared between hosts: a volume), or Redis (nothing shared)
+    result_store: Literal["file", "redis"] = "file"
     api_token: str | None = None
     kernel_module: str = DEFAULT_KERNEL
 

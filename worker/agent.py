@@ -36,7 +36,7 @@ class WorkerAgent:
     ) -> None:
         self.backend = backend
         self.settings = settings
-        self.storage = Storage(settings.storage_dir)
+        self.storage = Storage.from_settings(settings)
         self.procs = max(1, int(procs or os.cpu_count() or 1))
         self.host = socket.gethostname()
         # an explicit id names a worker that survives restarts (farm up gives one): a new
@@ -154,7 +154,7 @@ class WorkerAgent:
         return sum(t.is_alive() for t in self._threads)
 
     def _slot(self, i: int) -> None:
-        ex = Executor(str(self.storage.root), self.settings.kernel_module)
+        ex = Executor(self.storage.spec(), self.settings.kernel_module)
         try:
             ex.start()
         except Exception:

@@ -36,14 +36,14 @@ def _fatal_types(kernel) -> tuple[type[BaseException], ...]:
 class TaskRunner:
     """Runs one request dict; used in the child process (and directly in tests)."""
 
-    def __init__(self, storage_root: str, kernel_module: str) -> None:
+    def __init__(self, storage: dict[str, Any], kernel_module: str) -> None:
         from mltfarm.services.settings import load_kernel
         from mltfarm.services.storage import Storage, encode_result
 
         self._encode = encode_result
 
         self.kernel = load_kernel(kernel_module)
-        self.storage = Storage(storage_root)
+        self.storage = Storage.from_spec(storage)
         self.scenes: OrderedDict[str, Any] = OrderedDict()
         self.fatal = _fatal_types(self.kernel)
 
@@ -106,7 +106,7 @@ class TaskRunner:
             }
 
 
-def _child_main(conn, storage_root: str, kernel_module: str) -> None:
+def _child_main(conn, storage: dict[str, Any], kernel_module: str) -> None:
     import signal
 
     # The parent decides when we stop (a process-group SIGTERM must not kill a running task
@@ -124,7 +124,7 @@ def _child_main(conn, storage_root: str, kernel_module: str) -> None:
     import threading
 
     threading.Thread(target=watchdog, daemon=True).start()
-    runner = TaskRunner(storage_root, kernel_module)
+    runner = TaskRunner(storage, kernel_module)
     conn.send({"ready": True, "pid": os.getpid()})
     while True:
         try:
@@ -139,8 +139,8 @@ def _child_main(conn, storage_root: str, kernel_module: str) -> None:
 class Executor:
     """A child process plus its pipe; restartable."""
 
-    def __init__(self, storage_root: str, kernel_module: str) -> None:
-        self.storage_root = storage_root
+    def __init__(self, storage: dict[str, Any], kernel_module: str) -> None:
+        self.storage = storage
         self.kernel_module = kernel_module
         self.ctx = mp.get_context("spawn")
         self.proc: Any = None
@@ -149,7 +149,7 @@ class Executor:
     def start(self) -> None:
         parent, child = self.ctx.Pipe()
         self.proc = self.ctx.Process(
-            target=_child_main, args=(child, self.storage_root, self.kernel_module), daemon=True
+            target=_child_main, args=(child, self.storage, self.kernel_module), daemon=True
         )
         self.proc.start()
         child.close()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -208,10 +207,19 @@ def get_job(request: Request, job_id: JobId, backend: BackendDep) -> Response:
     )
 
 
-def _file(storage, rel: str, media: str, name: str) -> FileResponse:
+def _file(storage, rel: str, media: str, name: str) -> Response:
+    """A file store serves the file; the Redis store, its bytes."""
     if not rel or not storage.exists(rel):
         raise HTTPException(404, detail="not available yet")
-    return FileResponse(storage.path(rel), media_type=media, filename=name)
+    path = storage.local_path(rel)
+    if path is not None:
+        return FileResponse(path, media_type=media, filename=name)
+    try:
+        data = storage.read_bytes(rel)
+    except FileNotFoundError as e:
+        raise HTTPException(404, detail="not available yet") from e
+    disp = {"Content-Disposition": f'attachment; filename="{name}"'}
+    return Response(data, media_type=media, headers=disp)
 
 
 @router.get(
@@ -220,7 +228,7 @@ def _file(storage, rel: str, media: str, name: str) -> FileResponse:
     summary="The final EXR",
     responses={**ERRORS, 200: {"content": {"image/x-exr": {}}}},
 )
-def result_exr(job_id: JobId, backend: BackendDep, storage: StorageDep) -> FileResponse:
+def result_exr(job_id: JobId, backend: BackendDep, storage: StorageDep) -> Response:
     job = _get(backend, job_id)
     if job.state != JobState.DONE:
         raise HTTPException(409, detail=f"job is {job.state}, not done")
@@ -233,7 +241,7 @@ def result_exr(job_id: JobId, backend: BackendDep, storage: StorageDep) -> FileR
     summary="The final PNG",
     responses={**ERRORS, 200: {"content": {"image/png": {}}}},
 )
-def result_png(job_id: JobId, backend: BackendDep, storage: StorageDep) -> FileResponse:
+def result_png(job_id: JobId, backend: BackendDep, storage: StorageDep) -> Response:
     job = _get(backend, job_id)
     if job.state != JobState.DONE:
         raise HTTPException(409, detail=f"job is {job.state}, not done")
@@ -255,14 +263,13 @@ def preview_png(
     if not rel or not storage.exists(rel):
         raise HTTPException(404, detail="not available yet")
     try:
-        etag = _preview_etag(rel, os.stat(storage.path(rel)))
+        etag = _preview_etag(rel, storage.stamp(rel))
         if matches(request, etag):
             return not_modified(etag)
-        # The merger replaces the file (os.replace) while pages read it: read it whole
-        # from one open file, so the bytes, their length and the ETag all belong together.
-        with open(storage.path(rel), "rb") as f:
-            etag = _preview_etag(rel, os.fstat(f.fileno()))
-            data = f.read()
+        # The merger replaces the preview while pages read it: the bytes and the ETag come
+        # from one version (one open file, or one read of the Redis store).
+        data, stamp = storage.read_stamped(rel)
+        etag = _preview_etag(rel, stamp)
     except FileNotFoundError as e:
         raise HTTPException(404, detail="not available yet") from e
     headers = {"ETag": etag, "Cache-Control": NO_CACHE,
@@ -270,8 +277,8 @@ def preview_png(
     return Response(data, media_type="image/png", headers=headers)
 
 
-def _preview_etag(rel: str, st: os.stat_result) -> str:
-    return weak_etag(f"{rel}:{st.st_ino}:{st.st_mtime_ns}:{st.st_size}".encode())
+def _preview_etag(rel: str, stamp: str) -> str:
+    return weak_etag(f"{rel}:{stamp}".encode())
 
 
 @router.post(

@@ -221,8 +221,10 @@ async def result_metadata(
         raise HTTPException(409, detail=f"job is {job.state}, not done")
     if not job.result_exr or not storage.exists(job.result_exr):
         raise HTTPException(404, detail="not available yet")
-    path = str(storage.path(job.result_exr))
-    meta = await run_in_threadpool(
-        _metadata.get, (job.id, job.result_exr), lambda: read_metadata(path, job.id)
-    )
+
+    def read() -> Any:
+        with storage.as_file(job.result_exr) as path:
+            return read_metadata(str(path), job.id)
+
+    meta = await run_in_threadpool(_metadata.get, (job.id, job.result_exr), read)
     return json_response(request, meta)

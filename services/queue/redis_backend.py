@@ -33,7 +33,12 @@ _ACTIVE_STATES = ("bootstrapping", "rendering")
 def connect(url: str, cluster: bool | None = None, decode: bool = True) -> Any:
     """A client for ``url``: a RedisCluster when the server is a cluster node (None: ask
     the server), else a plain one."""
-    kw: dict[str, Any] = dict(decode_responses=decode, socket_connect_timeout=5)
+    # A read that hangs (a host cut off the network) fails after 30 s instead of blocking a
+    # worker forever; the blocking reads the farm makes wait at most a few seconds.
+    kw: dict[str, Any] = dict(
+        decode_responses=decode, socket_connect_timeout=5, socket_timeout=30,
+        socket_keepalive=True,
+    )  # fmt: skip
     if cluster is None:
         probe = redis.Redis.from_url(url, **kw)
         try:

@@ -29,6 +29,27 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def free_port_pair(offset: int = 10000) -> int:
+    """A free port whose ``port + offset`` is free too (a cluster node's bus port)."""
+    import random
+
+    for _ in range(200):
+        port = random.randint(20000, 65535 - offset - 1)
+        socks = []
+        try:
+            for p in (port, port + offset):
+                s = socket.socket()
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return port
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no free port pair")
+
+
 def redis_available(url: str = SHARED_REDIS) -> bool:
     try:
         import redis
@@ -73,11 +94,15 @@ class RedisServer:
         if self.aof:
             args += ["--appendonly", "yes", "--appendfsync", self.fsync]
         args += self.extra
-        self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        log = open(self.dir / "redis.log", "ab")  # noqa: SIM115 (the server owns it)
+        self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT)
         import redis
 
-        r = redis.Redis(port=self.port)
+        r = redis.Redis(port=self.port, socket_connect_timeout=1, retry_on_error=[], retry=None)
         for _ in range(200):
+            if self.proc.poll() is not None:
+                tail = (self.dir / "redis.log").read_text(errors="replace")[-2000:]
+                raise RuntimeError(f"redis-server exited: {tail}")
             try:
                 if r.ping():
                     return self
@@ -101,6 +126,8 @@ class RedisCluster3:
 
     def __init__(self, workdir: Path) -> None:
         self.servers = [RedisServer(workdir / f"node{i}") for i in range(3)]
+        for s in self.servers:
+            s.port = free_port_pair()
         self.cli = shutil.which("redis-cli")
         if self.cli is None:
             pytest.skip("redis-cli is not installed")

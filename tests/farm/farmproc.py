@@ -48,6 +48,7 @@ class Farm:
             }
         )
         self.env.update(env)
+        self.own_dirs = env.get("MLTFARM_RESULT_STORE") == "redis"
         self.procs: dict[str, subprocess.Popen] = {}
         self.port = 0
         self._n = 0
@@ -62,9 +63,12 @@ class Farm:
     def start(self, name: str, *args: str) -> subprocess.Popen:
         self._n += 1
         log = open(self.tmp / f"{name}.{self._n}.log", "w")  # noqa: SIM115 (the child owns it)
+        env = dict(self.env)
+        if self.own_dirs:  # a folder of its own: proves that nothing is shared on disk
+            env["MLTFARM_STORAGE_DIR"] = str(self.tmp / f"disk-{name}")
         p = subprocess.Popen(
             [sys.executable, "-m", "mltfarm.cli", *args],
-            env=self.env,
+            env=env,
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,
