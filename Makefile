@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 PYTHON ?= python3
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-slow test-stress test-ci-extra lint format typecheck bench bench-quick clean
+.PHONY: venv demo test test-slow test-stress test-ci-extra test-netns test-netns-ci lint format typecheck bench bench-quick clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -33,6 +33,13 @@ test-stress: $(STAMP)
 ## The bounded subset of slow/stress suites that CI runs.
 test-ci-extra: $(STAMP)
 	$(VENV)/bin/pytest -q -m "(slow or stress) and ci"
+
+## The farm across hosts in network namespaces (root and iproute2): all, or CI's subset.
+test-netns: $(STAMP)
+	$(VENV)/bin/pytest -q -m netns tests/netns
+
+test-netns-ci: $(STAMP)
+	$(VENV)/bin/pytest -q -m "netns and ci" tests/netns
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -188,6 +188,11 @@ def _settings(args: argparse.Namespace, **extra: Any):
 
 
 def _logging(level: str) -> None:
+    import faulthandler
+
+    # `kill -USR1 <pid>` prints every thread's stack to the log: how to see where a stuck
+    # component is stuck, without stopping it
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     logging.basicConfig(
         level=level.upper(),
         stream=sys.stderr,
