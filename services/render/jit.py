@@ -1,0 +1,124 @@
+"""Numba compilation for the renderer's per-lane code.
+
+Two decorators, one policy:
+
+* :func:`lane` — scalar code of one lane (a BSDF eval, a light sample, a vector op),
+  called from kernels. No allocation (``_nrt=False``: passing arrays into it does no
+  reference counting, which otherwise costs an atomic pair per call and per array).
+* :func:`kernel` — a ``for i in range(n):`` loop over lanes whose body calls lanes.
+  Outputs are preallocated by the caller, so kernels do not allocate either.
+
+Both compile with ``cache=True``, ``nogil=True``, the numpy error model (a division by
+zero gives inf/nan, which the kernels count and drop; no exception paths) and **no
+fastmath**: the same job must give the same bits on every CPU a farm has, so nothing may
+be reassociated or contracted into an FMA that another CPU would round differently.
+
+Numba's own cache is keyed by the defining file's mtime only: a kernel whose callee in
+another module changed would load stale machine code. Every function of this package is
+therefore stamped with one hash of the whole ``services/render`` source tree, and cached
+under :func:`cache_dir` (``MLTFARM_NUMBA_CACHE_DIR``, else ``NUMBA_CACHE_DIR``, else the
+user cache), which works for an installed, read-only package and the compose image.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from collections.abc import Callable
+from functools import cache
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numba
+from numba.core import caching
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+PACKAGE = Path(__file__).resolve().parent
+CACHE_ENV = "MLTFARM_NUMBA_CACHE_DIR"
+
+_OPTIONS: dict[str, Any] = {
+    "cache": True,
+    "nogil": True,
+    "fastmath": False,
+    "error_model": "numpy",
+    "_nrt": False,
+}
+
+
+@cache
+def package_hash() -> str:
+    """A hash of every ``.py`` file of the render package (path and bytes)."""
+    h = hashlib.sha256()
+    for f in sorted(PACKAGE.rglob("*.py")):
+        h.update(str(f.relative_to(PACKAGE)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:20]
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are kept (see the module docstring)."""
+    d = os.environ.get(CACHE_ENV) or os.environ.get("NUMBA_CACHE_DIR")
+    if d:
+        return Path(d)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "mltfarm" / "numba"
+
+
+class _PackageLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLocator):
+    """Caches this package's functions under :func:`cache_dir`, stamped with
+    :func:`package_hash` instead of the one file's mtime."""
+
+    def __init__(self, py_func: Any, py_file: str) -> None:
+        self._py_file = py_file
+        self._lineno = py_func.__code__.co_firstlineno
+        rel = Path(py_file).resolve().relative_to(PACKAGE.parent)
+        # One folder per source hash: checkouts of different versions (worktrees, a farm
+        # mid-upgrade) sharing a cache folder must not keep evicting each other.
+        self._cache_path = str(cache_dir() / package_hash() / rel.parent)
+
+    def get_cache_path(self) -> str:
+        return self._cache_path
+
+    def get_source_stamp(self) -> Any:
+        return package_hash()
+
+    @classmethod
+    def from_function(cls, py_func: Any, py_file: str) -> _PackageLocator | None:
+        try:
+            Path(py_file).resolve().relative_to(PACKAGE)
+        except ValueError:
+            return None
+        self = cls(py_func, py_file)
+        try:
+            self.ensure_cache_path()
+        except OSError:
+            return None  # unwritable: numba falls back to its own locators
+        return self
+
+
+if _PackageLocator not in caching.CacheImpl._locator_classes:
+    caching.CacheImpl._locator_classes.insert(0, _PackageLocator)
+
+_njit: Any = numba.njit  # `_nrt` is a real but untyped option
+
+
+def lane(fn: F) -> F:
+    """Compile one lane's scalar code (see the module docstring)."""
+    return _njit(**_OPTIONS)(fn)  # type: ignore[no-any-return]
+
+
+def kernel(fn: F) -> F:
+    """Compile a loop over lanes (see the module docstring)."""
+    return _njit(**_OPTIONS)(fn)  # type: ignore[no-any-return]
+
+
+def compile_report(started: float, dispatchers: list[Any]) -> dict[str, float | int]:
+    """How many kernels were compiled now or loaded from the cache, and how long it took."""
+    compiled = loaded = 0
+    for d in dispatchers:
+        st = d.stats
+        compiled += sum(st.cache_misses.values())
+        loaded += sum(st.cache_hits.values())
+    return {"compiled": compiled, "loaded": loaded, "seconds": time.perf_counter() - started}
