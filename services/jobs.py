@@ -14,7 +14,7 @@ import secrets
 import time
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -22,8 +22,12 @@ from .settings import FarmSettings
 
 PRIORITIES = 10  # priority levels 0..9, 9 = most urgent
 DEFAULT_PRIORITY = 5
+# The farm's names of the renderer's integrators, kept static so that the API and the
+# scheduler never import the renderer (numba, Embree); tests/test_packaging.py checks
+# them against services.render.integrators' registry and its Traits.metropolis.
+IntegratorName = Literal["pt", "bdpt", "pssmlt", "mmlt", "mlt"]
+INTEGRATORS: tuple[str, ...] = get_args(IntegratorName)
 MLT_INTEGRATORS = ("pssmlt", "mmlt", "mlt")
-INTEGRATORS = ("pt", "bdpt", *MLT_INTEGRATORS)
 
 
 MutationName = Literal["bidir", "lens", "caustic", "multichain", "lens_subpath"]
@@ -119,7 +123,7 @@ class RenderParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    integrator: Literal["pt", "bdpt", "pssmlt", "mmlt", "mlt"] = "pt"
+    integrator: IntegratorName = "pt"
     spp: int = Field(16, ge=1, le=1 << 24, description="pt/bdpt samples per pixel")
     mpp: float = Field(16.0, gt=0, le=1e7, description="MLT mutations per pixel")
     chains: int | None = Field(

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
-from mltfarm.services.render import kernel
+from mltfarm.services.render import integrators, kernel
 from mltfarm.services.render.scene.compile import compile_scene
 from mltfarm.services.render.scene.compiled import CompiledScene
 from mltfarm.services.render.scene.loader import load_scene
@@ -119,7 +119,7 @@ def run_pipeline(cs: CompiledScene, s: kernel.RenderSettings, unit_order=None) -
     and are merged in canonical order, as the farm does."""
     pl = kernel.plan(cs, s)
     norm = None
-    if s.integrator in kernel.MLT_FAMILY:
+    if integrators.traits(s).metropolis:
         parts = [kernel.run_bootstrap(cs, s, a, b) for a, b in pl.bootstrap_ranges]
         norm = kernel.finish_bootstrap(cs, s, parts)
     order = list(range(pl.n_units)) if unit_order is None else list(unit_order)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from mltfarm.services import bench
 from mltfarm.services.bench import metrics, references, report
-from mltfarm.services.render import kernel
+from mltfarm.services.render import integrators, kernel
 from mltfarm.services.render.imageio import read_exr, write_exr
 
 
@@ -179,6 +179,7 @@ def test_default_chains_follow_the_integrator() -> None:
     from mltfarm.services.render.integrators import mlt_common
 
     mlt = kernel.RenderSettings(integrator="mlt")
-    assert mlt.chains == kernel.default_chains("mlt") == 2 * mlt_common.chains_per_unit(mlt)
+    default = integrators.get("mlt").traits.default_chains
+    assert mlt.chains == default == 2 * mlt_common.chains_per_unit(mlt)
     assert kernel.RenderSettings(integrator="pssmlt").chains == 2048
     assert kernel.RenderSettings(integrator="mlt", chains=5).chains == 5

@@ -203,7 +203,7 @@ class Recorder:
 def chain_run(cs, s, norm, chains, starts=None, n_mut=6):
     """run_chains on the given chain ids (and start indices); returns (film, recorder)."""
     ctx = kernel.context(cs, s)
-    contrib, dims = mlt_common._integrator(s.integrator)
+    contrib, dims = mlt_common._chain(s)
     _, _, M = s.resolved(cs)
     w, h, _ = s.resolved(cs)
     chains = np.asarray(chains, dtype=np.int64)
@@ -226,7 +226,7 @@ def mmlt_job():
 
 def test_chain_start_state_depends_only_on_seed_and_bootstrap_index(mmlt_job):
     cs, s, parts, norm = mmlt_job
-    _, dims = mlt_common._integrator("mmlt")
+    _, dims = mlt_common._chain(s)
     M = SMALL["max_depth"]
     D = dims(M)
     idx = np.array([5, 4096, 77, 5, 12000, 3])

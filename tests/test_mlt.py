@@ -28,7 +28,7 @@ import multiprocessing as mp
 import mlt_helpers as mh
 import numpy as np
 import pytest
-from mltfarm.services.render import kernel
+from mltfarm.services.render import integrators, kernel
 from mltfarm.services.render.integrators import mlt_common
 from mltfarm.services.render.scene.model import (
     Conductor,
@@ -325,7 +325,7 @@ def test_units_in_any_order_and_in_two_processes_give_a_bitwise_identical_image(
     with cf.ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
         for integ in ("mmlt", "pssmlt"):
             cs = mh.scene("cornell")
-            chains = 3 * mlt_common.CHAINS_PER_UNIT + 100
+            chains = 3 * integrators.get(integ).traits.chains_per_unit + 100
             s = kernel.RenderSettings(integrator=integ, chains=chains, **MP)
             pl = kernel.plan(cs, s)
             assert pl.n_units >= 4 and len(pl.bootstrap_ranges) >= 3
@@ -375,7 +375,6 @@ def test_separate_direct_is_on_by_default_for_mlt_with_only_delta_lights():
 def test_time_fit_gives_separate_direct_a_share_of_the_budget():
     """With separate_direct and no direct_spp, the direct units get DIRECT_SHARE of a
     time budget (at least 16 spp), so their noise falls with the budget too."""
-    from mltfarm.services.render.integrators import mlt_common
 
     egg = mh.scene("egg")  # a spot light: separate_direct is on by default
     s = kernel.RenderSettings(integrator="mlt", width=16, height=16, bootstrap=8192)

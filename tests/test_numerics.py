@@ -76,15 +76,15 @@ class Injector:
 
 def patch_contribution(monkeypatch, kind: str, bands=((0.0, 0.05), (0.4, 0.43))) -> dict:
     holder: dict = {}
-    orig = mlt_common._integrator
+    orig = mlt_common._chain
 
-    def patched(name):
-        fn, dims = orig(name)
+    def patched(s):
+        fn, dims = orig(s)
         inj = Injector(fn, kind, bands)
         holder.setdefault("injectors", []).append(inj)
         return inj, dims
 
-    monkeypatch.setattr(mlt_common, "_integrator", patched)
+    monkeypatch.setattr(mlt_common, "_chain", patched)
     return holder
 
 

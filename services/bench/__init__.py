@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from ..jobs import MLT_INTEGRATORS
+
 QUICK_SCENES = {"cornell": (64, 64), "door": (72, 40)}
 QUICK_BUDGETS = [3.0, 6.0, 12.0]
 FULL_SCENES = ["cornell", "door", "egg", "pool"]
@@ -283,14 +285,15 @@ def _row(label: str, integ: str, seed: int, budget: float, r: Any, ref: Any,
     err = metrics.errors(r.image, ref.image, ref.floor, flip=flip)
     large, muts = c.get("large_steps", 0.0), c.get("mutations", 0.0)
     la = c.get("large_accepted", 0.0)
+    mlt = r.settings.integrator in MLT_INTEGRATORS
     return {
         "scene": label, "integrator": integ, "seed": seed, "budget": budget,
         "seconds": r.wall_seconds, "mutations_or_samples": r.work, **err,
         "width": r.image.shape[1], "height": r.image.shape[0],
-        "spp": r.settings.spp if integ in ("pt", "bdpt") else "",
-        "mpp": r.settings.mpp if integ not in ("pt", "bdpt") else "",
-        "bootstrap": r.settings.bootstrap if integ not in ("pt", "bdpt") else "",
-        "chains": r.settings.chains if integ not in ("pt", "bdpt") else "",
+        "spp": "" if mlt else r.settings.spp,
+        "mpp": r.settings.mpp if mlt else "",
+        "bootstrap": r.settings.bootstrap if mlt else "",
+        "chains": r.settings.chains if mlt else "",
         "bootstrap_seconds": r.bootstrap_seconds, "probe_seconds": r.probe_seconds,
         "rays": c.get("rays", 0.0), "rays_per_second": t["rays_per_second"],
         "vertices_per_second": t["vertices_per_second"],

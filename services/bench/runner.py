@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from mltfarm.services.render import kernel
+from mltfarm.services.render import integrators, kernel
 
 # The bootstrap's share of an MLT render's time budget. b's error is part of the
 # estimator's error, so the bootstrap grows with the budget (as the mutations do),
@@ -134,7 +134,7 @@ def bootstrap_rate(scene: Any, s: kernel.RenderSettings) -> float:
 def settings_for_budget(scene: Any, s: kernel.RenderSettings, seconds: float, workers: int,
                         probe_seconds: float = 1.0) -> kernel.RenderSettings:  # fmt: skip
     """fit_to_time, with an MLT bootstrap sized to BOOTSTRAP_SHARE of the budget."""
-    if s.integrator in kernel.MLT_FAMILY:
+    if integrators.traits(s).metropolis:
         rate = bootstrap_rate(scene, s)
         n = BOOTSTRAP_SHARE * seconds * workers * rate
         n = max(MIN_BOOTSTRAP, int(math.ceil(n / BLOCK)) * BLOCK)
@@ -145,7 +145,7 @@ def settings_for_budget(scene: Any, s: kernel.RenderSettings, seconds: float, wo
 
 def scale_work(s: kernel.RenderSettings, factor: float) -> kernel.RenderSettings:
     """The same render with ``factor`` times the work: spp, or mpp and the bootstrap."""
-    if s.integrator in ("pt", "bdpt"):
+    if not integrators.traits(s).metropolis:
         return dataclasses.replace(s, spp=max(1, round(s.spp * factor)))
     boot = max(MIN_BOOTSTRAP, int(math.ceil(s.bootstrap * factor / BLOCK)) * BLOCK)
     budget = s.time_budget * factor if s.time_budget else None

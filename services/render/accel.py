@@ -1,28 +1,119 @@
-"""Ray traversal: the only module that talks to embreex.
+"""Ray traversal: the only module that talks to embreex, and hit reconstruction.
 
 The Embree scene is built once from whole arrays (one triangle soup geometry) and
-queried in float32 batches. Hit points, normals and barycentric interpolation are
-recomputed in float64 from the scene's own vertices, so only the traversal itself
-is float32. Because embreex's tnear is fixed at 0, every secondary ray origin is
-offset along the geometric normal by :func:`offset_ray_origin`.
+queried in float32 batches. Hit points and normals are rebuilt in float64 from
+Embree's (primID, u, v) and the scene's own vertices (:func:`surface`), so only the
+traversal itself is float32. Because embreex's tnear is fixed at 0, every secondary
+ray origin is offset along the geometric normal (:func:`offset_origin`).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
+from . import vecmath as vm
+from .jit import kernel, lane
 from .scene.compiled import CompiledScene
 
 # pbrt-v4 bounds the float error of a hit point by gamma(n) * sum|p_i|; Mitsuba 3
 # offsets by (1 + max|p|) * 1500 eps. Embree works in float32 and our origins are
 # rounded to float32, so the error is ~|p| * 2^-23 times a small factor; we offset
 # by |p| * 2^-15 plus an absolute floor for points near the world origin.
-_REL_OFFSET = 2.0**-15
-_ABS_OFFSET = 1e-7
+REL_OFFSET = 2.0**-15
+ABS_OFFSET = 1e-7
+
+
+class Geometry(NamedTuple):
+    """Per-triangle data the lanes read (F triangles): the kernels' view of the mesh."""
+
+    v0: np.ndarray  # (F, 3) float64 first vertex
+    e1: np.ndarray  # (F, 3) float64 v1 - v0
+    e2: np.ndarray  # (F, 3) float64 v2 - v0
+    ng: np.ndarray  # (F, 3) float64 unit geometric normal (winding order)
+    n0: np.ndarray  # (F, 3) float64 shading normal at v0
+    dn1: np.ndarray  # (F, 3) float64 n1 - n0
+    dn2: np.ndarray  # (F, 3) float64 n2 - n0
+    flat: np.ndarray  # (F,) bool: shade with ng
+    material: np.ndarray  # (F,) int32
+    light: np.ndarray  # (F,) int32 area light id or -1
+    degenerate: np.ndarray  # (F,) bool: zero area, never hit
+
+
+@lane
+def offset_origin(p, ng, w):
+    """p moved off its surface along ng, to the side w points to."""
+    s = max(abs(p[0]), max(abs(p[1]), abs(p[2]))) * REL_OFFSET + ABS_OFFSET
+    if vm.dot(ng, w) < 0.0:
+        s = -s
+    return (p[0] + ng[0] * s, p[1] + ng[1] * s, p[2] + ng[2] * s)
+
+
+@lane
+def surface(geo, prim, u, v):
+    """Hit point p, unit geometric normal ng and unit shading normal ns of triangle
+    ``prim`` at Embree barycentrics (u, v), in float64."""
+    p = vm.add(vm.row(geo.v0, prim), vm.add(vm.scale(vm.row(geo.e1, prim), u),
+                                            vm.scale(vm.row(geo.e2, prim), v)))  # fmt: skip
+    ng = vm.row(geo.ng, prim)
+    if geo.flat[prim]:
+        return p, ng, ng
+    ns = vm.add(vm.row(geo.n0, prim), vm.add(vm.scale(vm.row(geo.dn1, prim), u),
+                                             vm.scale(vm.row(geo.dn2, prim), v)))  # fmt: skip
+    length = vm.length(ns)
+    if not (length > 1e-12) or not math.isfinite(length):
+        return p, ng, ng
+    return p, ng, vm.scale(ns, 1.0 / length)
+
+
+@lane
+def segment(p, ng_p, q, ng_q, q_on_surface):
+    """The shadow ray between surface point p and q (both ends offset; q only if it is
+    on a surface): origin, unit direction and the distance to stop short of q."""
+    w = vm.sub(q, p)
+    o = offset_origin(p, ng_p, w)
+    target = offset_origin(q, ng_q, vm.neg(w)) if q_on_surface else q
+    d = vm.sub(target, o)
+    dist = vm.length(d)
+    return o, vm.scale(d, 1.0 / max(dist, 1e-300)), dist * (1.0 - 1e-6)
+
+
+@kernel
+def _hits(geo, o, d, prim_raw, u, v, valid, t, prim, p, ng, ns, mat, light):
+    for i in range(prim_raw.shape[0]):
+        k = prim_raw[i]
+        if k < 0 or geo.degenerate[k]:
+            valid[i], t[i], prim[i], mat[i], light[i] = False, np.inf, 0, 0, 0
+            for c in range(3):
+                p[i, c], ng[i, c], ns[i, c] = 0.0, 0.0, 0.0
+            continue
+        pi, ngi, nsi = surface(geo, k, float(u[i]), float(v[i]))
+        valid[i], prim[i], mat[i], light[i] = True, k, geo.material[k], geo.light[k]
+        t[i] = vm.dot(vm.sub(pi, vm.row(o, i)), vm.row(d, i))
+        for c in range(3):
+            p[i, c], ng[i, c], ns[i, c] = pi[c], ngi[c], nsi[c]
+
+
+@kernel
+def _offsets(p, ng, w, out):
+    for i in range(p.shape[0]):
+        q = offset_origin(vm.row(p, i), vm.row(ng, i), vm.row(w, i))
+        out[i, 0], out[i, 1], out[i, 2] = q
+
+
+@kernel
+def _segments(p, ng_p, q, ng_q, q_on_surface, o, d, tmax):
+    for i in range(p.shape[0]):
+        oi, di, ti = segment(vm.row(p, i), vm.row(ng_p, i), vm.row(q, i), vm.row(ng_q, i),
+                             q_on_surface)  # fmt: skip
+        for c in range(3):
+            o[i, c], d[i, c] = oi[c], di[c]
+        tmax[i] = ti
 
 
 def offset_ray_origin(p: np.ndarray, ng: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -30,9 +121,10 @@ def offset_ray_origin(p: np.ndarray, ng: np.ndarray, w: np.ndarray) -> np.ndarra
 
     p, ng, w: (n, 3) float64 (ng unit). Returns (n, 3) float64.
     """
-    scale = np.abs(p).max(axis=1) * _REL_OFFSET + _ABS_OFFSET
-    side = np.where(np.einsum("ij,ij->i", ng, w) < 0.0, -1.0, 1.0)
-    return p + ng * (scale * side)[:, None]
+    p, ng, w = (np.ascontiguousarray(a, dtype=np.float64) for a in (p, ng, w))
+    out = np.empty_like(p)
+    _offsets(p, ng, w, out)
+    return out
 
 
 @dataclass
@@ -69,38 +161,43 @@ class Hit:
         return int(self.valid.shape[0])
 
 
+def _geometry(scene: CompiledScene) -> Geometry:
+    p = scene.vertices[scene.indices]  # (F, 3, 3)
+    ng = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    length = np.linalg.norm(ng, axis=1)
+    nv = scene.normals[scene.indices]
+    c = np.ascontiguousarray
+    return Geometry(
+        v0=c(p[:, 0]), e1=c(p[:, 1] - p[:, 0]), e2=c(p[:, 2] - p[:, 0]),
+        ng=c(ng / np.maximum(length, 1e-300)[:, None]),
+        n0=c(nv[:, 0]), dn1=c(nv[:, 1] - nv[:, 0]), dn2=c(nv[:, 2] - nv[:, 0]),
+        flat=c(scene.tri_flat, dtype=bool), material=c(scene.tri_material, dtype=np.int32),
+        light=c(scene.tri_light, dtype=np.int32), degenerate=length <= 0.0,
+    )  # fmt: skip
+
+
 class Accel:
-    """An Embree BVH over a compiled scene, plus ray and time counters."""
+    """An Embree BVH over a compiled scene, its :class:`Geometry`, and ray counters."""
 
     def __init__(self, scene: CompiledScene) -> None:
         from embreex import mesh_construction, rtcore_scene
 
         self.scene = scene
+        self.geo = _geometry(scene)
         self._embree = rtcore_scene.EmbreeScene()
         tris = scene.vertices[scene.indices].astype(np.float32)  # (F, 3, 3) soup
         mesh_construction.TriangleMesh(self._embree, tris)
-        p = scene.vertices[scene.indices]
-        ng = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-        length = np.linalg.norm(ng, axis=1)
-        self.tri_area = 0.5 * length
-        self.tri_ng = ng / np.maximum(length, 1e-300)[:, None]  # (F, 3)
-        self.tri_degenerate = length <= 0.0
-        # Hit points and shading normals are v0 + u e1 + v e2: three gathers per query.
-        self._v0 = np.ascontiguousarray(p[:, 0])
-        self._e1 = np.ascontiguousarray(p[:, 1] - p[:, 0])
-        self._e2 = np.ascontiguousarray(p[:, 2] - p[:, 0])
-        self._all_flat = bool(np.all(scene.tri_flat))
-        nv = scene.normals[scene.indices]
-        self._n0 = np.ascontiguousarray(nv[:, 0])
-        self._dn1 = np.ascontiguousarray(nv[:, 1] - nv[:, 0])
-        self._dn2 = np.ascontiguousarray(nv[:, 2] - nv[:, 0])
+        self.tri_area = 0.5 * np.linalg.norm(np.cross(self.geo.e1, self.geo.e2), axis=1)
+        self.tri_ng = self.geo.ng
+        self.tri_degenerate = self.geo.degenerate
         self.rays = 0
         self.embree_seconds = 0.0
         # The BVH is built lazily on the first query: build it now so that its
         # cost is not charged to the first render batch.
-        self._run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), None, "INTERSECT")
+        self.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), None, "INTERSECT")
 
-    def _run(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray | None, query: str) -> object:
+    def run(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray | None, query: str) -> object:
+        """One timed Embree call on float32 rays (``embreex``'s ``scene.run``)."""
         t0 = time.perf_counter()
         dists = None if tmax is None else tmax.astype(np.float32)
         out = self._embree.run(o, d, dists=dists, query=query, output=query == "INTERSECT")
@@ -110,33 +207,28 @@ class Accel:
 
     def intersect(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray | None = None) -> Hit:
         """Closest hits of rays o + t d, d unit. o, d: (n, 3) float64."""
-        s = self.scene
         n = o.shape[0]
         if n == 0:
-            return _empty_hit()
-        out = self._run(o.astype(np.float32), d.astype(np.float32), tmax, "INTERSECT")
-        prim_raw = out["primID"].astype(np.int64)  # type: ignore[index]
-        valid = prim_raw >= 0
-        prim = np.where(valid, prim_raw, 0)
-        valid &= ~self.tri_degenerate[prim]
-        u = out["u"].astype(np.float64)  # type: ignore[index]
-        v = out["v"].astype(np.float64)  # type: ignore[index]
-        p = self._v0[prim] + u[:, None] * self._e1[prim] + v[:, None] * self._e2[prim]
-        ng = self.tri_ng[prim]
-        if self._all_flat:
-            ns = ng
+            o = d = np.zeros((0, 3))
+            out = {"primID": np.zeros(0, np.int32), "u": np.zeros(0, np.float32),
+                   "v": np.zeros(0, np.float32)}  # fmt: skip
         else:
-            ns_raw = self._n0[prim] + u[:, None] * self._dn1[prim] + v[:, None] * self._dn2[prim]
-            ns = _shading_normal(ns_raw, ng, s.tri_flat[prim])
-        t = np.where(valid, np.einsum("ij,ij->i", p - o, d), np.inf)
-        bary = np.column_stack([u, v])
-        return Hit(valid, t, prim, p, ng, ns, bary, s.tri_material[prim], s.tri_light[prim], s)
+            out = self.run(o.astype(np.float32), d.astype(np.float32), tmax, "INTERSECT")
+        valid, t, prim = np.empty(n, bool), np.empty(n), np.empty(n, np.int64)
+        p, ng, ns = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        mat, light = np.empty(n, np.int32), np.empty(n, np.int32)
+        u, v = out["u"], out["v"]  # type: ignore[index]
+        o64 = np.ascontiguousarray(o, dtype=np.float64)
+        d64 = np.ascontiguousarray(d, dtype=np.float64)
+        _hits(self.geo, o64, d64, out["primID"], u, v, valid, t, prim, p, ng, ns, mat, light)  # type: ignore[index]
+        bary = np.column_stack([u, v]).astype(np.float64)
+        return Hit(valid, t, prim, p, ng, ns, bary, mat, light, self.scene)
 
     def occluded(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray) -> np.ndarray:
         """(n,) bool: something blocks o + t d for t in (0, tmax). d unit, float64."""
         if o.shape[0] == 0:
             return np.zeros(0, bool)
-        out = self._run(o.astype(np.float32), d.astype(np.float32), tmax, "OCCLUDED")
+        out = self.run(o.astype(np.float32), d.astype(np.float32), tmax, "OCCLUDED")
         return np.asarray(out) == 0
 
     def visible(self, p: np.ndarray, ng_p: np.ndarray, q: np.ndarray, ng_q: np.ndarray | None
@@ -146,26 +238,13 @@ class Accel:
         p, q: (n, 3) float64; ng_p, ng_q: their unit geometric normals (ng_q None for
         points not on a surface, such as point lights). Both ends are offset.
         """
-        w = q - p
-        o = offset_ray_origin(p, ng_p, w)
-        target = q if ng_q is None else offset_ray_origin(q, ng_q, -w)
-        d = target - o
-        dist = np.linalg.norm(d, axis=1)
-        d = d / np.maximum(dist, 1e-300)[:, None]
-        return ~self.occluded(o, d, dist * (1.0 - 1e-6))
-
-
-def _shading_normal(ns_raw: np.ndarray, ng: np.ndarray, flat: np.ndarray) -> np.ndarray:
-    length = np.linalg.norm(ns_raw, axis=1)
-    use_ng = flat | (length <= 1e-12)
-    return np.where(use_ng[:, None], ng, ns_raw / np.maximum(length, 1e-300)[:, None])
-
-
-def _empty_hit() -> Hit:
-    z = np.zeros(0)
-    z3 = np.zeros((0, 3))
-    zi = np.zeros(0, np.int32)
-    return Hit(np.zeros(0, bool), z, np.zeros(0, np.int64), z3, z3, z3, np.zeros((0, 2)), zi, zi)
+        n = p.shape[0]
+        f = np.ascontiguousarray
+        o, d, tmax = np.empty((n, 3)), np.empty((n, 3)), np.empty(n)
+        nq = f(np.zeros((n, 3)) if ng_q is None else ng_q, dtype=np.float64)
+        _segments(f(p, dtype=np.float64), f(ng_p, dtype=np.float64), f(q, dtype=np.float64),
+                  nq, ng_q is not None, o, d, tmax)  # fmt: skip
+        return ~self.occluded(o, d, tmax)
 
 
 class AccelCache:

@@ -10,10 +10,36 @@ world points (pbrt-v4's PerspectiveCamera::We/PDF_We/SampleWi, with a pinhole).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
+from . import vecmath as vm
+from .jit import lane
 from .scene.compiled import CompiledScene
+
+
+class CameraData(NamedTuple):
+    """The kernels' view of the camera."""
+
+    o: np.ndarray  # (3,) float64 position
+    R: np.ndarray  # (3, 3) float64 columns: camera x, y, z in world space
+    tan_x: float
+    tan_y: float
+    width: int
+    height: int
+
+
+@lane
+def raster_ray(cam, px, py):
+    """The unit world direction through continuous raster point (px, py)."""
+    xc = -(2.0 * px / cam.width - 1.0) * cam.tan_x
+    yc = -(2.0 * py / cam.height - 1.0) * cam.tan_y
+    R = cam.R
+    d = (R[0, 0] * xc + R[0, 1] * yc + R[0, 2],
+         R[1, 0] * xc + R[1, 1] * yc + R[1, 2],
+         R[2, 0] * xc + R[2, 1] * yc + R[2, 2])  # fmt: skip
+    return vm.normalize(d)
 
 
 class Camera:
@@ -32,6 +58,8 @@ class Camera:
         # Area of the image rectangle on the plane z = 1 in camera space.
         self.image_area = (2.0 * self.tan_x) * (2.0 * self.tan_y)
         self.forward = R[:, 2].copy()
+        self.data = CameraData(self.o, np.ascontiguousarray(R), self.tan_x, self.tan_y,
+                               self.width, self.height)  # fmt: skip
 
     @property
     def n_pixels(self) -> int:

@@ -2,59 +2,71 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-FLUSH_SPLATS = 1 << 20
+from .jit import kernel, lane
+
+# Film.stats slots
+SPLATS = 0
+NONFINITE = 1
+
+
+@lane
+def deposit(sums, stats, pixel, r, g, b):
+    """Add one splat to ``sums`` ((H*W, 3) float64) unless a component is NaN or Inf,
+    which is counted in ``stats[NONFINITE]`` and dropped whole."""
+    if not (math.isfinite(r) and math.isfinite(g) and math.isfinite(b)):
+        stats[NONFINITE] += 1
+        return
+    sums[pixel, 0] += r
+    sums[pixel, 1] += g
+    sums[pixel, 2] += b
+    stats[SPLATS] += 1
+
+
+@kernel
+def _add(sums, stats, pixel, value, active):
+    for i in range(pixel.shape[0]):
+        if active[i]:
+            deposit(sums, stats, pixel[i], value[i, 0], value[i, 1], value[i, 2])
 
 
 class Film:
     """Accumulates weighted RGB splats into ``(height, width, 3)`` float64 sums.
 
     Any splat with a NaN or Inf component is rejected whole and counted in
-    :attr:`nonfinite`; nothing non-finite ever reaches the sums. Splats are
-    buffered and binned in batches of about FLUSH_SPLATS, because a bincount
-    costs time proportional to the film size however few splats it gets (the
-    flush points depend only on the splat sequence, so results stay reproducible).
+    :attr:`nonfinite`; nothing non-finite ever reaches the sums. Splats are added in
+    the order given, so a film is a pure function of its splat sequence.
+    Kernels write into :attr:`sums` and :attr:`stats` directly through :func:`deposit`.
     """
 
     def __init__(self, width: int, height: int) -> None:
         self.width = width
         self.height = height
-        self._sum = np.zeros((3, width * height), dtype=np.float64)
-        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
-        self._pending_count = 0
-        self.nonfinite = 0
-        self.splats = 0
+        self.sums = np.zeros((width * height, 3), dtype=np.float64)
+        self.stats = np.zeros(2, dtype=np.int64)
+
+    @property
+    def nonfinite(self) -> int:
+        return int(self.stats[NONFINITE])
+
+    @property
+    def splats(self) -> int:
+        return int(self.stats[SPLATS])
 
     def add(self, pixel: np.ndarray, value: np.ndarray, active: np.ndarray | None = None) -> None:
         """pixel: (n,) int64 linear index; value: (n, 3) float64; active: (n,) bool."""
-        ok = np.isfinite(value).all(axis=1)
-        if active is not None:
-            self.nonfinite += int(np.count_nonzero(active & ~ok))
-            ok &= active
-        else:
-            self.nonfinite += int(np.count_nonzero(~ok))
-        if not np.any(ok):
-            return
-        self._pending.append((pixel[ok], value[ok]))
-        self._pending_count += int(np.count_nonzero(ok))
-        if self._pending_count >= FLUSH_SPLATS:
-            self.flush()
-
-    def flush(self) -> None:
-        if not self._pending:
-            return
-        pix = np.concatenate([p for p, _ in self._pending])
-        val = np.concatenate([v for _, v in self._pending])
-        self._pending.clear()
-        self._pending_count = 0
-        self.splats += int(pix.shape[0])
-        n = self.width * self.height
-        for c in range(3):
-            self._sum[c] += np.bincount(pix, weights=val[:, c], minlength=n)
+        pixel = np.ascontiguousarray(pixel, dtype=np.int64)
+        n = pixel.shape[0]
+        if n and (pixel.min() < 0 or pixel.max() >= self.sums.shape[0]):
+            raise IndexError(f"pixel index outside the {self.width}x{self.height} film")
+        value = np.ascontiguousarray(value, dtype=np.float64).reshape(n, 3)
+        act = np.ones(n, bool) if active is None else np.ascontiguousarray(active, dtype=bool)
+        _add(self.sums, self.stats, pixel, value, act)
 
     @property
     def data(self) -> np.ndarray:
         """(height, width, 3) float64 sums."""
-        self.flush()
-        return self._sum.T.reshape(self.height, self.width, 3).copy()
+        return self.sums.reshape(self.height, self.width, 3).copy()

@@ -21,9 +21,11 @@ from typing import Any
 import numpy as np
 
 from ..film import Film
+from ..job import RNG_DIRECT, RNG_PROBE, BootstrapPart, NoLightError, Normalization, Plan, unit_rng
 from ..sampling import AliasTable
 from ..scene.compiled import LIGHT_POINT, LIGHT_SPOT
 from . import mmlt, pssmlt
+from .base import traits
 from .bdpt import splat
 from .common import SceneContext
 from .pss import DOMAIN_BOOTSTRAP, DOMAIN_CHAIN, propose, stream_keys, uniforms, wrap01
@@ -33,35 +35,26 @@ BOOTSTRAP_BLOCK = 4096
 DOMAIN_RESAMPLE = 3
 DOMAIN_DIRECT = 4
 DOMAIN_STRATEGY = 5
-DIRECT_RNG_KIND = 7  # kernel.unit_rng kind of the separate direct-lighting units
 DIRECT_SPP = 16  # Mitsuba 0.6 MLT's directSamples
 DIRECT_UNIT_SAMPLES = 1 << 18
-CHAINS_PER_UNIT = 1024
-MLT_CHAINS_PER_UNIT = 8192  # see chains_per_unit
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 Contribution = Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray, int]]
 
 
-# mlt (path-space MLT) shares mmlt's bootstrap: one (s, t) sample per path length.
-_MULTIPLEXED = ("mmlt", "mlt")
-
-
-def _integrator(name: str) -> tuple[Contribution, Callable[[int], int]]:
-    if name in _MULTIPLEXED:
+def _chain(s: Any) -> tuple[Contribution, Callable[[int], int]]:
+    """The contribution and primary-sample layout of the integrator's bootstrap and PSS
+    chains: mlt (path-space MLT) shares mmlt's, one (s, t) sample per path length."""
+    if traits(s).multiplexed:
         return mmlt.contribution, mmlt.dims
-    if name == "pssmlt":
-        return pssmlt.contribution, pssmlt.dims
-    raise ValueError(f"integrator '{name}' has no primary-sample-space chain")
+    return pssmlt.contribution, pssmlt.dims
 
 
 def _depth_of(s: Any, index: np.ndarray, max_depth: int) -> np.ndarray | None:
-    """mmlt: bootstrap sample i explores paths of 1 + i % max_depth edges."""
-    return 1 + index % max_depth if s.integrator in _MULTIPLEXED else None
+    """Multiplexed: bootstrap sample i explores paths of 1 + i % max_depth edges."""
+    return 1 + index % max_depth if traits(s).multiplexed else None
 
 
-def plan(scene: Any, s: Any) -> Any:
-    from ..kernel import Plan
-
+def plan(scene: Any, s: Any) -> Plan:
     w, h, _ = s.resolved(scene)
     n_boot = max(int(s.bootstrap), 1)
     per = BOOTSTRAP_BLOCK * max(1, math.ceil(n_boot / BOOTSTRAP_BLOCK / 8))
@@ -92,11 +85,12 @@ def separate_direct(s: Any, scene: Any) -> bool:
     pool 0.058 against 0.061 (a wash), and with 16 spp pool 0.113 against 0.079 and door
     0.027 against 0.020 (the lamp reflected in pool's water is a small, bright E S L
     highlight that a path tracer resolves poorly)."""
-    if s.integrator not in _MULTIPLEXED:
+    t = traits(s)
+    if not t.multiplexed:
         return False
     value = (s.options or {}).get("separate_direct", "auto")
     if value == "auto":
-        return s.integrator == "mlt" and only_delta_lights(scene)
+        return t.path_space and only_delta_lights(scene)
     return bool(value)
 
 
@@ -118,7 +112,7 @@ def chains_per_unit(s: Any) -> int:
     """Chains advanced in lockstep by one render unit. An mlt step traces ~2.4 rays per
     chain, so at 1024 lanes it is numpy's per-call overhead (Embree ~2 % of the time):
     pool, one core, 1024 / 4096 / 8192 lanes ran 27k / 48k / 49k mutations/s."""
-    return MLT_CHAINS_PER_UNIT if s.integrator == "mlt" else CHAINS_PER_UNIT
+    return traits(s).chains_per_unit
 
 
 def mutations_per_chain(s: Any, n_pixels: int) -> int:
@@ -150,22 +144,20 @@ def primary_samples(seed: int, index: np.ndarray, D: int, strata: int = 1,
 
 
 def _stratified_columns(s: Any, M: int) -> tuple[int, ...]:
-    if s.integrator in _MULTIPLEXED:
+    if traits(s).multiplexed:
         return (0, 1, camera_dims(M) + light_dims(M))
     return (0, 1)
 
 
 def bootstrap_samples(s: Any, index: np.ndarray, D: int, M: int) -> np.ndarray:
-    strata = M if s.integrator in _MULTIPLEXED else 1
+    strata = M if traits(s).multiplexed else 1
     return primary_samples(s.seed, index, D, strata, _stratified_columns(s, M))
 
 
 def run_bootstrap(ctx: SceneContext, s: Any, start: int, stop: int) -> Any:
-    from ..kernel import BootstrapPart
-
     if start % BOOTSTRAP_BLOCK:
         raise ValueError(f"bootstrap ranges must start at multiples of {BOOTSTRAP_BLOCK}")
-    contrib, dims = _integrator(s.integrator)
+    contrib, dims = _chain(s)
     _, _, M = s.resolved(ctx.scene)
     D = dims(M)
     weights = np.zeros(stop - start)
@@ -174,7 +166,7 @@ def run_bootstrap(ctx: SceneContext, s: Any, start: int, stop: int) -> Any:
         b1 = min(b0 + BOOTSTRAP_BLOCK, stop)
         index = np.arange(b0, b1, dtype=np.int64)
         X = bootstrap_samples(s, index, D, M)
-        if s.integrator in _MULTIPLEXED:
+        if traits(s).multiplexed:
             depth = _depth_of(s, index, M)
             I_pick, I_all = mmlt.bootstrap_contribution(ctx, X, depth, M)
             I = I_pick if pbrt_starts(s) else I_all  # see mmlt.redraw_strategy
@@ -238,7 +230,6 @@ def _finite_positive(x: np.ndarray) -> np.ndarray:
 
 
 def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
-    from ..kernel import NoLightError, Normalization
 
     parts = sorted(parts, key=lambda p: p.start)
     _check_tiling(parts, int(s.bootstrap))
@@ -308,7 +299,7 @@ def chain_starts(s: Any, w: np.ndarray, b_d: np.ndarray, b: float, M: int, scene
     bucket = _bucket(s, np.arange(w.size), M)
     order = _sample_order(s, w.size, M, scene)
     W_d = np.bincount(bucket, weights=w, minlength=M + 1)
-    alloc = np.where(W_d > 0, b_d, 0.0) if s.integrator in _MULTIPLEXED else (W_d > 0) * 1.0
+    alloc = np.where(W_d > 0, b_d, 0.0) if traits(s).multiplexed else (W_d > 0) * 1.0
     share = b  # an mmlt chain of length d carries b_d of b
     if not alloc.sum() > 0:  # b's estimates missed every length the weights found
         alloc, share = W_d, float(W_d.sum())
@@ -320,7 +311,7 @@ def chain_starts(s: Any, w: np.ndarray, b_d: np.ndarray, b: float, M: int, scene
         gain.append(np.full(n_d[d], alloc[d] * n / (share * n_d[d])))
     deal = np.random.Generator(np.random.Philox(key=int(stream_keys(
         s.seed, DOMAIN_RESAMPLE, np.array([2]))[0]))).permutation(n)  # fmt: skip
-    g = np.concatenate(gain)[deal] if s.integrator == "mmlt" else ones
+    g = np.concatenate(gain)[deal] if traits(s).per_length_b else ones
     return np.concatenate(strata)[deal].astype(np.int64), g
 
 
@@ -335,7 +326,7 @@ def start_samples(ctx: SceneContext, s: Any, index: np.ndarray, depth: np.ndarra
     redrawn (mmlt.redraw_strategy) from a stream of (seed, bootstrap index), so a
     start is still a function of the job seed and the bootstrap index alone."""
     X = bootstrap_samples(s, index, D, M)
-    if s.integrator not in _MULTIPLEXED or pbrt_starts(s) or depth is None:
+    if not traits(s).multiplexed or pbrt_starts(s) or depth is None:
         return X
     u = uniforms(stream_keys(s.seed, DOMAIN_STRATEGY, index), 0, 2)
     return mmlt.redraw_strategy(ctx, X, depth, M, u)
@@ -351,7 +342,7 @@ def _sample_order(s: Any, n: int, M: int, scene: Any) -> np.ndarray:
     """Bootstrap indices sorted by (path length bucket, Morton code of the pixel)."""
     w, h, _ = s.resolved(scene)
     index = np.arange(n, dtype=np.int64)
-    strata = M if s.integrator in _MULTIPLEXED else 1
+    strata = M if traits(s).multiplexed else 1
     X = primary_samples(s.seed, index, 2, strata, (0, 1))
     ix = np.minimum((X[:, 0] * w).astype(np.int64), w - 1)
     iy = np.minimum((X[:, 1] * h).astype(np.int64), h - 1)
@@ -377,10 +368,11 @@ def _check_tiling(parts: list[Any], n: int) -> None:
         raise ValueError(f"bootstrap parts cover [0, {at}), expected [0, {n})")
 
 
-def chain_b(norm: Any, depth: np.ndarray, integrator: str) -> np.ndarray | float:
-    """The b that Kelemen's weights need for each chain: an mmlt chain keeps one
-    path length d, so its own b_d (the direct-emission grid's share for d = 1)."""
-    if integrator != "mmlt":
+def chain_b(norm: Any, depth: np.ndarray, per_length: bool) -> np.ndarray | float:
+    """The b that Kelemen's weights need for each chain: a chain that keeps one path
+    length d (``Traits.per_length_b``) has its own b_d (the direct-emission grid's
+    share for d = 1)."""
+    if not per_length:
         return float(norm.b)
     return per_length_b(norm.b_sum, norm.b_n, norm.direct)[depth]
 
@@ -396,7 +388,7 @@ def per_length_b(b_sum: np.ndarray, b_n: np.ndarray, direct: float) -> np.ndarra
 def _bucket(s: Any, index: np.ndarray, M: int) -> np.ndarray:
     """Which partial sum of b a sample feeds: its path length for mmlt, else 0.
     Bucket 1 (one-edge paths) is the direct-emission grid's, so it stays empty."""
-    if s.integrator not in _MULTIPLEXED:
+    if not traits(s).multiplexed:
         return np.zeros(index.size, np.int64)
     return 1 + index % M
 
@@ -428,20 +420,21 @@ def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
     n_chain_units = math.ceil(s.chains / chains_per_unit(s))
     if unit >= n_chain_units:
         return _two_part(run_direct_unit(ctx, s, unit - n_chain_units), 1)
-    if s.integrator == "mlt":
+    if traits(s).path_space:
         from . import mlt
 
         part = 0 if separate_direct(s, ctx.scene) else None
         return _two_part(mlt.run_unit(ctx, s, unit, norm), part)
-    contrib, dims = _integrator(s.integrator)
+    contrib, dims = _chain(s)
     w, h, M = s.resolved(ctx.scene)
-    chains = np.arange(unit * CHAINS_PER_UNIT, min((unit + 1) * CHAINS_PER_UNIT, s.chains))
+    cpu = chains_per_unit(s)
+    chains = np.arange(unit * cpu, min((unit + 1) * cpu, s.chains))
     film = Film(w, h)
     depth = np.asarray(norm.chain_depth)[chains]
     gain = np.asarray(norm.chain_gain, dtype=np.float64)
     stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains], depth,
                        mutations_per_chain(s, w * h), film, contrib, dims(M), M,
-                       b=chain_b(norm, depth, s.integrator),
+                       b=chain_b(norm, depth, traits(s).per_length_b),
                        gain=gain[chains] if gain.size else 1.0)  # fmt: skip
     stats["nonfinite"] += film.nonfinite
     return _two_part((film.data, stats), 0 if separate_direct(s, ctx.scene) else None)
@@ -464,14 +457,13 @@ def _two_part(result: tuple[np.ndarray, dict[str, float]], part: int | None
 def run_direct_unit(ctx: SceneContext, s: Any, k: int) -> tuple[np.ndarray, dict[str, float]]:
     """Samples [k * DIRECT_UNIT_SAMPLES, ...) of the direct-lighting path tracer
     (max depth 2: emitters seen directly and direct lighting, with NEE and MIS)."""
-    from ..kernel import unit_rng
     from . import path as pt
 
     w, h, _ = s.resolved(ctx.scene)
     total = direct_spp(s) * w * h
     begin, end = k * DIRECT_UNIT_SAMPLES, min((k + 1) * DIRECT_UNIT_SAMPLES, total)
     film = Film(w, h)
-    st = pt.render_samples(ctx, film, begin, end, unit_rng(s.seed, DIRECT_RNG_KIND, k), 2)
+    st = pt.render_samples(ctx, film, begin, end, unit_rng(s.seed, RNG_DIRECT, k), 2)
     counts = {"direct_samples": float(st.samples), "vertices": float(st.vertices),
               "nonfinite": float(film.nonfinite)}  # fmt: skip
     return film.data, counts
@@ -490,7 +482,6 @@ def fit_direct(ctx: SceneContext, s: Any, seconds: float, workers: int) -> tuple
     import dataclasses
     import time
 
-    from ..kernel import unit_rng
     from . import path as pt
 
     if not separate_direct(s, ctx.scene):
@@ -498,7 +489,7 @@ def fit_direct(ctx: SceneContext, s: Any, seconds: float, workers: int) -> tuple
     w, h, _ = s.resolved(ctx.scene)
     n = min(w * h, 1 << 14)
     t0 = time.perf_counter()
-    pt.render_samples(ctx, Film(w, h), 0, n, unit_rng(s.seed, 99, 1), 2)
+    pt.render_samples(ctx, Film(w, h), 0, n, unit_rng(s.seed, RNG_PROBE, 1), 2)
     rate = n / max(time.perf_counter() - t0, 1e-9) * max(workers, 1)  # samples/s, all workers
     opts = dict(s.options or {})
     if "direct_spp" not in opts:
@@ -520,7 +511,7 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     """
     opts = s.options or {}
     kelemen = bool(opts.get("kelemen_weights", False))
-    depth_arg = depth if s.integrator == "mmlt" else None
+    depth_arg = depth if traits(s).per_length_b else None
     keys = stream_keys(s.seed, DOMAIN_CHAIN, chains)
     # ---- chain state (one row per chain) -----------------------------------------
     X = start_samples(ctx, s, start, depth_arg, D, M)  # (n, D) current primary samples
@@ -564,7 +555,7 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
     """(mutations/s, bootstrap samples/s) on one core, measured for ~seconds."""
     import time
 
-    contrib, dims = _integrator(s.integrator)
+    contrib, dims = _chain(s)
     _, _, M = s.resolved(ctx.scene)
     n = min(chains_per_unit(s), s.chains)
     # The second block when there is one: the first also estimates the directly seen
@@ -587,7 +578,7 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
     chain_depth = depth if depth is not None else start * 0
 
     def chains_for(k: int) -> None:
-        if s.integrator == "mlt":
+        if traits(s).path_space:
             from . import mlt
 
             mlt.run_chains(ctx, s, np.arange(n), start, k, film, M)

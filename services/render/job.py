@@ -1,0 +1,151 @@
+"""What a render job is, as data: settings, plan, normalization, results, unit streams.
+
+A leaf module: the integrators and :mod:`~mltfarm.services.render.kernel` import it,
+it imports neither (the integrator registry is consulted lazily, at validation).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from .scene.compiled import CompiledScene
+
+MAX_SAMPLES_PER_UNIT = 1 << 22
+
+# unit_rng kinds: which kind of work a stream belongs to
+RNG_SAMPLES = 0  # a pt/bdpt unit
+RNG_DIRECT = 7  # a separate direct-lighting unit of the MLT family
+RNG_PROBE = 99  # the throughput probe of fit_to_time (never part of a render)
+
+
+class NoLightError(RuntimeError):
+    """The bootstrap found no light-carrying path: the image would be black."""
+
+
+class UnsupportedError(ValueError):
+    """The scene uses a feature the chosen integrator does not support."""
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    integrator: str = "pt"
+    spp: int = 16
+    mpp: float = 16.0
+    chains: int | None = None  # None: the integrator's default (Traits.default_chains)
+    bootstrap: int = 100_000
+    p_large: float = 0.3
+    seed: int = 0
+    max_depth: int | None = None
+    width: int | None = None
+    height: int | None = None
+    time_budget: float | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from .integrators import get  # the registry imports this module: look it up late
+
+        integrator = get(self.integrator)  # raises ValueError naming the known ones
+        if self.chains is None:
+            object.__setattr__(self, "chains", integrator.traits.default_chains)  # frozen
+
+    @property
+    def n_chains(self) -> int:
+        """``chains`` after defaulting (never None once constructed)."""
+        assert self.chains is not None
+        return self.chains
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> RenderSettings:
+        names = {f.name for f in fields(RenderSettings)}
+        return RenderSettings(**{k: v for k, v in d.items() if k in names})
+
+    def resolved(self, scene: CompiledScene) -> tuple[int, int, int]:
+        """(width, height, max_depth) after applying the scene's defaults."""
+        return (
+            self.width or scene.width,
+            self.height or scene.height,
+            self.max_depth or scene.max_depth,
+        )
+
+
+@dataclass
+class Plan:
+    bootstrap_ranges: list[tuple[int, int]]
+    n_units: int
+    unit_cost: list[float]
+
+
+class Record:
+    """npz (de)serialization for the small result dataclasses (no pickle)."""
+
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        arrays = {k: np.asarray(v) for k, v in asdict(self).items() if k != "counts"}  # type: ignore[call-overload]
+        counts = getattr(self, "counts", None)
+        if counts is not None:
+            arrays["__counts_keys"] = np.array(sorted(counts), dtype=str)
+            arrays["__counts_vals"] = np.array([counts[k] for k in sorted(counts)], np.float64)
+        np.savez(buf, **arrays)
+        return buf.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Any:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            kw: dict[str, Any] = {}
+            for f in fields(cls):  # type: ignore[arg-type]
+                if f.name == "counts":
+                    keys = [str(k) for k in z["__counts_keys"]]
+                    kw["counts"] = {
+                        k: float(v) for k, v in zip(keys, z["__counts_vals"], strict=True)
+                    }
+                elif f.name in z.files:  # fields added later keep their defaults
+                    v = z[f.name]
+                    kw[f.name] = v.item() if v.ndim == 0 else v
+            return cls(**kw)
+
+
+@dataclass
+class UnitResult(Record):
+    film: np.ndarray  # (H, W, 3) float64 sum of splats
+    counts: dict[str, float]
+
+
+@dataclass
+class BootstrapPart(Record):
+    start: int
+    weights: np.ndarray  # (stop-start,) float64 chain-start resampling weights I(x)
+    estimates: np.ndarray  # (stop-start,) float64 per-sample estimates of b (paths > 1 edge)
+    direct: float = 0.0  # b's share from directly visible emitters (the part at 0 only)
+    direct_var: float = 0.0  # the variance of that estimate (collapsed strata, see b_se)
+
+
+@dataclass
+class Normalization(Record):
+    b: float  # the normalization: the mean of I over primary sample space
+    chain_start: np.ndarray  # (chains,) int64 bootstrap sample index per chain
+    chain_depth: np.ndarray  # (chains,) int64 (mmlt), else zeros
+    direct: float = 0.0  # b's share from directly visible emitters
+    b_sum: np.ndarray = field(default_factory=lambda: np.zeros(1))  # (M+1,) per path length
+    b_n: np.ndarray = field(default_factory=lambda: np.zeros(1))  # (M+1,) sample counts
+    # (chains,) float64 splat gain per chain (mmlt: b_d n / (b n_d)); empty means all 1
+    chain_gain: np.ndarray = field(default_factory=lambda: np.ones(0))
+    b_se: float = 0.0  # standard error of b from the bootstrap samples' spread
+
+
+def unit_rng(seed: int, kind: int, index: int) -> np.random.Generator:
+    """A counter-based stream for (job seed, kind of work, index)."""
+    return np.random.Generator(np.random.Philox(np.random.SeedSequence([seed, kind, index])))
+
+
+def samples_per_unit(total: int) -> int:
+    """Samples per pt/bdpt unit: at least 8 units for parallelism, at most ~4M samples."""
+    per = max(math.ceil(total / 8), 1 << 14)
+    return min(per, MAX_SAMPLES_PER_UNIT)
