@@ -179,7 +179,8 @@ def chain_histogram(kind: str, weights: dict[str, float], steps: int, n_chains: 
         X0, ess = exact_starts(kind, M, n_chains, seed, 1 << 21 if n_chains <= 4096 else 1 << 23)
     final: dict = {}
     counts = mlt.run_chains(ctx, s, np.arange(n_chains), np.zeros(n_chains, np.int64), steps,
-                            Film(4, 4), M, final=final, start_paths=X0)  # fmt: skip
+                            Film(ctx.camera.width, ctx.camera.height), M, final=final,
+                            start_paths=X0)  # fmt: skip
     X, m = final["X"], final["m"]
     ok = m.pixel >= 0
     h = np.zeros((ctx.camera.n_pixels, M))  # M: this histogram's max_depth
