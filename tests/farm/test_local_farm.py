@@ -70,7 +70,10 @@ def test_time_budget_stops_dispatching(tmp_path):
     r = render_local("slow", p, tmp_path / "t.exr", workers=2, settings=_fs())
     assert r.job.state == "done" and 1 <= r.job.units_done < 40
     assert r.job.units_done + r.job.units_dropped == 40
-    assert r.wall_seconds < 8
+    # Each unit sleeps 0.5 s, so by the deadline each of the 2 workers has done at most
+    # 3 and holds one more in flight; a farm that kept dispatching would do more. (Not a
+    # wall-clock bound: a loaded machine only does fewer.)
+    assert r.job.units_done <= 2 * (1.5 / 0.5 + 1)
 
 
 def test_a_kernel_that_kills_its_process_fails_the_job_not_the_worker(tmp_path):
