@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 
@@ -27,6 +28,29 @@ LIGHT_AREA = 0
 LIGHT_POINT = 1
 LIGHT_SPOT = 2
 LIGHT_CONSTANT = 3
+
+
+class MaterialArrays(NamedTuple):
+    """The material table as numba lanes take it (``mat`` in ``bsdfs.bsdf_eval`` etc.).
+
+    The one definition of the tuple's layout: every field is a contiguous array with the
+    dtype noted (lanes read ``mat.kind[m]``; numba compiles one specialization for this
+    exact tuple type, so always pass :attr:`MaterialTable.kernel_data`).
+    """
+
+    kind: np.ndarray  # (m,) int32
+    twosided: np.ndarray  # (m,) bool
+    reflectance: np.ndarray  # (m, 3) float64
+    transmittance: np.ndarray  # (m, 3) float64
+    eta: np.ndarray  # (m, 3) float64
+    k: np.ndarray  # (m, 3) float64
+    perfect_mirror: np.ndarray  # (m,) bool
+    alpha: np.ndarray  # (m,) float64
+    distribution: np.ndarray  # (m,) int32
+
+
+_MATERIAL_DTYPES = {"kind": np.int32, "twosided": np.bool_, "perfect_mirror": np.bool_,
+                    "distribution": np.int32}  # fmt: skip
 
 
 @dataclass
@@ -48,6 +72,15 @@ class MaterialTable:
     def is_delta(self) -> np.ndarray:
         """(m,) bool: the material's BSDF is a Dirac delta (mirror, glass)."""
         return (self.kind == CONDUCTOR) | (self.kind == DIELECTRIC)
+
+    @cached_property
+    def kernel_data(self) -> MaterialArrays:
+        """The arrays as one :class:`MaterialArrays` for kernels. Converted once and
+        cached: a table is not modified after it is built."""
+        return MaterialArrays(*(
+            np.ascontiguousarray(getattr(self, f), dtype=_MATERIAL_DTYPES.get(f, np.float64))
+            for f in MaterialArrays._fields
+        ))  # fmt: skip
 
 
 @dataclass
