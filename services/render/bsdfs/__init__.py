@@ -1,4 +1,5 @@
-"""Vectorized BSDFs with Mitsuba 3 semantics, dispatched per lane by material kind.
+"""BSDFs with Mitsuba 3 semantics: numba lanes dispatched per lane by material kind,
+and their array forms.
 
 All directions are unit (n, 3) float64 vectors in the local shading frame (z = shading
 normal; see :mod:`mltfarm.services.render.frame`). ``wo`` points toward the camera /
@@ -25,7 +26,12 @@ a lane with wo.z < 0 is mirrored to the front (z of wo and wi negated), like Mit
 ``twosided`` adapter; wo.z == 0 is always black. The dielectric is inherently two-sided.
 
 Invalid samples have ``valid = False`` and wi = f = weight = 0, pdf = 0. No function
-returns NaN or Inf for finite inputs.
+returns NaN or Inf, whatever the inputs: a non-finite direction or random number gives
+0 / an invalid sample.
+
+Each array function is one ``@kernel`` loop over the lanes of
+:mod:`.lanes` (``bsdf_eval``, ``bsdf_pdf``, ``bsdf_sample``, ``bsdf_is_delta``), which
+kernels elsewhere call directly with ``mt.kernel_data``; both give the same bits.
 """
 
 from __future__ import annotations
@@ -34,10 +40,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..scene.compiled import CONDUCTOR, DIELECTRIC, DIFFUSE, ROUGHCONDUCTOR, MaterialTable
-from . import conductor, dielectric, diffuse, roughconductor
+from ..jit import kernel
+from ..scene.compiled import MaterialTable
+from ..vecmath import row
+from .lanes import bsdf_eval, bsdf_is_delta, bsdf_pdf, bsdf_sample
 
-__all__ = ["BSDFSample", "eval", "is_delta", "pdf", "sample", "RADIANCE", "IMPORTANCE"]
+__all__ = [
+    "BSDFSample", "eval", "is_delta", "pdf", "sample", "RADIANCE", "IMPORTANCE",
+    "bsdf_eval", "bsdf_is_delta", "bsdf_pdf", "bsdf_sample",
+]  # fmt: skip
 
 RADIANCE = 0
 IMPORTANCE = 1
@@ -57,62 +68,63 @@ class BSDFSample:
     valid: np.ndarray  # (n,) bool
 
 
+# Inputs are converted to one dtype and layout each, so every call runs the same
+# compiled specialization (material ids int64, modes int64, C-contiguous float64).
+def _ids(mid) -> np.ndarray:
+    return np.ascontiguousarray(mid, dtype=np.int64).reshape(-1)
+
+
+def _dirs(v, n: int) -> np.ndarray:
+    return np.ascontiguousarray(v, dtype=np.float64).reshape(n, 3)
+
+
+@kernel
+def _is_delta_kernel(mat, mid, out):
+    for i in range(mid.shape[0]):
+        out[i] = bsdf_is_delta(mat, mid[i])
+
+
+@kernel
+def _eval_kernel(mat, mid, wo, wi, out):
+    for i in range(mid.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = bsdf_eval(mat, mid[i], row(wo, i), row(wi, i))
+
+
+@kernel
+def _pdf_kernel(mat, mid, wo, wi, out):
+    for i in range(mid.shape[0]):
+        out[i] = bsdf_pdf(mat, mid[i], row(wo, i), row(wi, i))
+
+
+@kernel
+def _sample_kernel(mat, mid, wo, u1, u2, mode, wi, f, p, weight, delta, transmission, eta,
+                   valid):  # fmt: skip
+    for i in range(mid.shape[0]):
+        r = bsdf_sample(mat, mid[i], row(wo, i), u1[i], u2[i, 0], u2[i, 1], mode[i])
+        wi[i, 0], wi[i, 1], wi[i, 2] = r[0]
+        f[i, 0], f[i, 1], f[i, 2] = r[1]
+        p[i] = r[2]
+        weight[i, 0], weight[i, 1], weight[i, 2] = r[3]
+        delta[i], transmission[i], eta[i], valid[i] = r[4], r[5], r[6], r[7]
+
+
 def is_delta(mt: MaterialTable, mid: np.ndarray) -> np.ndarray:
     """(n,) bool: the material of each lane is a delta BSDF (smooth conductor/dielectric)."""
-    return mt.is_delta[np.asarray(mid)]
-
-
-def _prepare(mt: MaterialTable, mid, wo) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    mid = np.asarray(mid, dtype=np.int64)
-    wo = np.asarray(wo, dtype=np.float64)
-    kind = mt.kind[mid]
-    flip = mt.twosided[mid] & (kind != DIELECTRIC) & (wo[:, 2] < 0.0)
-    return mid, kind, flip
-
-
-def _flip_z(v: np.ndarray, flip: np.ndarray) -> np.ndarray:
-    if not flip.any():
-        return np.asarray(v, dtype=np.float64)
-    v = np.array(v, dtype=np.float64, copy=True)
-    v[flip, 2] = -v[flip, 2]
-    return v
-
-
-def _lanes(kind: np.ndarray, code: int) -> slice | np.ndarray:
-    """The lanes of one material kind: a full slice when every lane has it (the
-    common case of a scene or batch with one kind), so no gather/scatter is paid."""
-    hit = kind == code
-    if hit.all():
-        return slice(None)
-    return np.flatnonzero(hit)
-
-
-def _any(idx: slice | np.ndarray) -> bool:
-    return isinstance(idx, slice) or idx.size > 0
-
-
-def _finite_rows(a: np.ndarray) -> np.ndarray:
-    return np.isfinite(a).all(axis=1) if a.ndim == 2 else np.isfinite(a)
+    shape = np.shape(mid)
+    ids = _ids(mid)
+    out = np.empty(ids.shape[0], dtype=np.bool_)
+    _is_delta_kernel(mt.kernel_data, ids, out)
+    return out.reshape(shape)
 
 
 def eval(mt: MaterialTable, mid, wo, wi, mode=RADIANCE) -> np.ndarray:
     """BSDF value f(wo, wi) without the cosine: (n, 3) float64; 0 for delta materials."""
     del mode  # every non-delta BSDF here is symmetric
-    mid, kind, flip = _prepare(mt, mid, wo)
-    wo, wi = _flip_z(wo, flip), _flip_z(wi, flip)
-    f = np.zeros((mid.shape[0], 3))
-    with np.errstate(all="ignore"):
-        idx = _lanes(kind, DIFFUSE)
-        if _any(idx):
-            f[idx] = diffuse.eval(mt.reflectance[mid[idx]], wo[idx], wi[idx])
-        idx = _lanes(kind, ROUGHCONDUCTOR)
-        if _any(idx):
-            m = mid[idx]
-            f[idx] = roughconductor.eval(
-                mt.reflectance[m], mt.eta[m], mt.k[m], mt.perfect_mirror[m],
-                mt.distribution[m], mt.alpha[m], wo[idx], wi[idx],
-            )  # fmt: skip
-    return np.where(_finite_rows(f)[:, None], f, 0.0)
+    ids = _ids(mid)
+    n = ids.shape[0]
+    out = np.empty((n, 3))
+    _eval_kernel(mt.kernel_data, ids, _dirs(wo, n), _dirs(wi, n), out)
+    return out
 
 
 def pdf(mt: MaterialTable, mid, wo, wi) -> np.ndarray:
@@ -120,18 +132,11 @@ def pdf(mt: MaterialTable, mid, wo, wi) -> np.ndarray:
 
     0 for delta materials. ``pdf(mt, mid, wi, wo)`` is the reverse pdf.
     """
-    mid, kind, flip = _prepare(mt, mid, wo)
-    wo, wi = _flip_z(wo, flip), _flip_z(wi, flip)
-    p = np.zeros(mid.shape[0])
-    with np.errstate(all="ignore"):
-        idx = _lanes(kind, DIFFUSE)
-        if _any(idx):
-            p[idx] = diffuse.pdf(wo[idx], wi[idx])
-        idx = _lanes(kind, ROUGHCONDUCTOR)
-        if _any(idx):
-            m = mid[idx]
-            p[idx] = roughconductor.pdf(mt.distribution[m], mt.alpha[m], wo[idx], wi[idx])
-    return np.where(np.isfinite(p) & (p > 0.0), p, 0.0)
+    ids = _ids(mid)
+    n = ids.shape[0]
+    out = np.empty(n)
+    _pdf_kernel(mt.kernel_data, ids, _dirs(wo, n), _dirs(wi, n), out)
+    return out
 
 
 def sample(mt: MaterialTable, mid, wo, u1, u2, mode=RADIANCE) -> BSDFSample:
@@ -140,58 +145,16 @@ def sample(mt: MaterialTable, mid, wo, u1, u2, mode=RADIANCE) -> BSDFSample:
     mid (n,) int; wo (n, 3); u1 (n,) in [0, 1) (lobe selection: dielectric);
     u2 (n, 2) in [0, 1)^2 (direction: diffuse, roughconductor); mode 0/1 or (n,).
     """
-    mid, kind, flip = _prepare(mt, mid, wo)
-    n = mid.shape[0]
-    wo = _flip_z(wo, flip)
-    u1 = np.asarray(u1, dtype=np.float64).reshape(n)
-    u2 = np.asarray(u2, dtype=np.float64).reshape(n, 2)
-    mode = np.broadcast_to(np.asarray(mode), (n,))
-    wi = np.zeros((n, 3))
-    f = np.zeros((n, 3))
-    weight = np.zeros((n, 3))
-    p = np.zeros(n)
-    valid = np.zeros(n, bool)
-    transmission = np.zeros(n, bool)
-    eta = np.ones(n)
-    with np.errstate(all="ignore"):
-        idx = _lanes(kind, DIFFUSE)
-        if _any(idx):
-            r = diffuse.sample(mt.reflectance[mid[idx]], wo[idx], u2[idx])
-            wi[idx], f[idx], p[idx], weight[idx], valid[idx] = r
-        idx = _lanes(kind, ROUGHCONDUCTOR)
-        if _any(idx):
-            m = mid[idx]
-            r = roughconductor.sample(
-                mt.reflectance[m], mt.eta[m], mt.k[m], mt.perfect_mirror[m],
-                mt.distribution[m], mt.alpha[m], wo[idx], u2[idx],
-            )  # fmt: skip
-            wi[idx], f[idx], p[idx], weight[idx], valid[idx] = r
-        idx = _lanes(kind, CONDUCTOR)
-        if _any(idx):
-            m = mid[idx]
-            r = conductor.sample(
-                mt.reflectance[m], mt.eta[m], mt.k[m], mt.perfect_mirror[m], wo[idx]
-            )
-            wi[idx], f[idx], p[idx], weight[idx], valid[idx] = r
-        idx = _lanes(kind, DIELECTRIC)
-        if _any(idx):
-            m = mid[idx]
-            r = dielectric.sample(
-                mt.reflectance[m], mt.transmittance[m], mt.eta[m, 0], wo[idx], u1[idx],
-                mode[idx],
-            )  # fmt: skip
-            wi[idx], f[idx], p[idx], weight[idx], valid[idx], transmission[idx], eta[idx] = r
-    valid &= _finite_rows(wi) & _finite_rows(f) & _finite_rows(weight) & np.isfinite(p)
-    valid &= p > 0.0
-    v3 = valid[:, None]
-    wi = np.where(v3, _flip_z(wi, flip), 0.0)
-    return BSDFSample(
-        wi=wi,
-        f=np.where(v3, f, 0.0),
-        pdf=np.where(valid, p, 0.0),
-        weight=np.where(v3, weight, 0.0),
-        delta=mt.is_delta[mid],
-        transmission=transmission & valid,
-        eta=np.where(valid & transmission, eta, 1.0),
-        valid=valid,
-    )
+    ids = _ids(mid)
+    n = ids.shape[0]
+    u1 = np.ascontiguousarray(u1, dtype=np.float64).reshape(n)
+    u2 = np.ascontiguousarray(u2, dtype=np.float64).reshape(n, 2)
+    modes = np.ascontiguousarray(np.broadcast_to(np.asarray(mode, dtype=np.int64), (n,)))
+    s = BSDFSample(
+        wi=np.empty((n, 3)), f=np.empty((n, 3)), pdf=np.empty(n), weight=np.empty((n, 3)),
+        delta=np.empty(n, np.bool_), transmission=np.empty(n, np.bool_), eta=np.empty(n),
+        valid=np.empty(n, np.bool_),
+    )  # fmt: skip
+    _sample_kernel(mt.kernel_data, ids, _dirs(wo, n), u1, u2, modes, s.wi, s.f, s.pdf,
+                   s.weight, s.delta, s.transmission, s.eta, s.valid)  # fmt: skip
+    return s

@@ -1,68 +1,64 @@
-"""Smooth conductor / perfect mirror (Mitsuba 3's ``conductor`` plugin) and the
-unpolarized complex-IOR Fresnel term shared with the rough conductor.
+"""Smooth conductor / perfect mirror (Mitsuba 3's ``conductor`` plugin), one lane.
 
-A delta BSDF: ``sample`` returns the mirror direction with lobe probability 1 and
+A delta BSDF: :func:`sample` returns the mirror direction with lobe probability 1 and
 weight ``specular_reflectance * F(cos theta_o)``; F = 1 for ``perfect_mirror``
-(Mitsuba's ``material="none"``). Front side only (wo.z > 0); two-sidedness is handled
-by the caller.
+(Mitsuba's ``material="none"``), else the complex-IOR Fresnel term
+(:func:`.fresnel.conductor`). Front side only (wo.z > 0); two-sidedness is handled by
+the dispatch (:mod:`.lanes`). ``eval`` and ``pdf`` are 0 (a delta), so there are none.
+
+:func:`fresnel_conductor` is the array form of the Fresnel term (for tests and tools).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ..jit import kernel, lane
+from . import fresnel
+
+ZERO3 = (0.0, 0.0, 0.0)
+
+
+@lane
+def reflect(w):
+    """Mirror about the local normal z: (x, y, z) -> (-x, -y, z)."""
+    return (-w[0], -w[1], w[2])
+
+
+@lane
+def sample(refl, eta, k, mirror, wo):
+    """Specular reflection; refl/eta/k 3-tuples, mirror bool, wo a local direction.
+
+    Returns (wi, f, pdf, weight, valid): pdf = 1 (the discrete lobe probability),
+    weight = refl F, f = weight / cos(wi) (so that f |cos| / pdf = weight).
+    """
+    cos_o = wo[2]
+    if not cos_o > 0.0:
+        return ZERO3, ZERO3, 0.0, ZERO3, False
+    F = fresnel.conductor_term(cos_o, eta, k, mirror)
+    weight = (refl[0] * F[0], refl[1] * F[1], refl[2] * F[2])
+    f = (weight[0] / cos_o, weight[1] / cos_o, weight[2] / cos_o)
+    return reflect(wo), f, 1.0, weight, True
+
+
+@kernel
+def _fresnel_conductor_kernel(cos_theta_i, eta, k, out):
+    for i in range(cos_theta_i.shape[0]):
+        r = fresnel.conductor(cos_theta_i[i], (eta[i, 0], eta[i, 1], eta[i, 2]),
+                              (k[i, 0], k[i, 1], k[i, 2]))  # fmt: skip
+        out[i, 0], out[i, 1], out[i, 2] = r[0], r[1], r[2]
+
 
 def fresnel_conductor(cos_theta_i: np.ndarray, eta: np.ndarray, k: np.ndarray) -> np.ndarray:
     """Unpolarized Fresnel reflectance of a conductor with IOR eta + i k (per channel).
 
     cos_theta_i (n,) >= 0 (light arrives from outside the conductor); eta, k (n, 3)
-    -> (n, 3) float64 in [0, 1]. Mitsuba's ``fresnel_conductor`` (after Moeller,
-    "Optics", 1988).
+    -> (n, 3) float64 in [0, 1].
     """
-    c = np.clip(cos_theta_i, 0.0, 1.0)[:, None]
-    c2 = c * c
-    s2 = 1.0 - c2
-    e2, k2 = eta * eta, k * k
-    temp_1 = e2 - k2 - s2
-    a_2_pb_2 = np.sqrt(np.maximum(temp_1 * temp_1 + 4.0 * k2 * e2, 0.0))
-    a = np.sqrt(np.maximum(0.5 * (a_2_pb_2 + temp_1), 0.0))
-    term_2 = 2.0 * c * a
-    term_1 = a_2_pb_2 + c2
-    term_3 = a_2_pb_2 * c2 + s2 * s2
-    term_4 = term_2 * s2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r_s = (term_1 - term_2) / (term_1 + term_2)
-        r = 0.5 * r_s * (1.0 + (term_3 - term_4) / (term_3 + term_4))  # (r_s + r_p) / 2
-    # 0/0 only for a vanishing IOR at grazing/normal incidence: total reflection
-    r[~np.isfinite(r)] = 1.0
-    return np.clip(r, 0.0, 1.0, out=r)
-
-
-def fresnel_term(
-    cos_theta_i: np.ndarray, eta: np.ndarray, k: np.ndarray, mirror: np.ndarray
-) -> np.ndarray:
-    """(n, 3) Fresnel factor: 1 for perfect mirrors, else :func:`fresnel_conductor`."""
-    F = fresnel_conductor(cos_theta_i, eta, k)
-    return np.where(mirror[:, None], 1.0, F)
-
-
-def reflect(w: np.ndarray) -> np.ndarray:
-    """Mirror about the local normal z: (x, y, z) -> (-x, -y, z)."""
-    return np.column_stack([-w[:, 0], -w[:, 1], w[:, 2]])
-
-
-def sample(
-    refl: np.ndarray, eta: np.ndarray, k: np.ndarray, mirror: np.ndarray, wo: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Specular reflection. refl/eta/k (n, 3), mirror (n,) bool, wo (n, 3).
-
-    Returns (wi, f, pdf, weight, valid): pdf = 1 (discrete lobe probability), weight =
-    refl * F, f = weight / cos(wi) (so that f |cos| / pdf = weight).
-    """
-    cos_o = wo[:, 2]
-    valid = cos_o > 0.0
-    wi = reflect(wo)
-    weight = np.where(valid[:, None], refl * fresnel_term(cos_o, eta, k, mirror), 0.0)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        f = weight / np.where(valid, cos_o, 1.0)[:, None]
-    return wi, f, valid.astype(np.float64), weight, valid
+    c = np.ascontiguousarray(cos_theta_i, dtype=np.float64).reshape(-1)
+    n = c.shape[0]
+    eta = np.ascontiguousarray(np.broadcast_to(eta, (n, 3)), dtype=np.float64)
+    k = np.ascontiguousarray(np.broadcast_to(k, (n, 3)), dtype=np.float64)
+    out = np.empty((n, 3))
+    _fresnel_conductor_kernel(c, eta, k, out)
+    return out

@@ -1,5 +1,5 @@
-"""Smooth dielectric interface (Mitsuba 3's ``dielectric`` plugin): a delta BSDF with
-a reflection and a transmission lobe, always two-sided.
+"""Smooth dielectric interface (Mitsuba 3's ``dielectric`` plugin), one lane: a delta
+BSDF with a reflection and a transmission lobe, always two-sided.
 
 ``eta = int_ior / ext_ior``; ``wo.z > 0`` means wo is outside (on the normal's side).
 The Fresnel reflectance F picks the lobe: reflection with probability F, transmission
@@ -15,11 +15,61 @@ transmission, where
 
 ``eta_it`` is the relative IOR in the direction of travel (eta when wo is outside,
 1/eta inside); it is returned as the sample's ``eta`` for transmission.
+
+:func:`fresnel` is the array form of :func:`.fresnel.dielectric` (for tests and tools).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from ..jit import kernel, lane
+from . import fresnel as fr
+
+ZERO3 = (0.0, 0.0, 0.0)
+
+
+@lane
+def refract(w, cos_theta_t, eta_ti):
+    """Refraction about the local normal (Mitsuba's ``refract``)."""
+    return (-eta_ti * w[0], -eta_ti * w[1], cos_theta_t)
+
+
+@lane
+def sample(refl, trans, eta, wo, u1, mode):
+    """Sample the reflection (u1 < F) or the transmission lobe.
+
+    refl, trans 3-tuples; eta the int/ext IOR; u1 in [0, 1); mode 0 radiance, 1
+    importance. Returns (wi, f, pdf, weight, valid, transmission, eta_out).
+    """
+    cos_o = wo[2]
+    r_i, cos_theta_t, eta_it, eta_ti = fr.dielectric(cos_o, eta)
+    # u1 < F (Mitsuba: <=): identical in distribution, but never picks a lobe of
+    # probability 0 (u1 = 0 with F = 0).
+    sel_r = u1 < r_i
+    if sel_r:
+        p = r_i
+        wi = (-wo[0], -wo[1], wo[2])
+        weight = refl
+    else:
+        p = 1.0 - r_i
+        wi = refract(wo, cos_theta_t, eta_ti)
+        s = eta_ti * eta_ti if mode == 0 else 1.0
+        weight = (trans[0] * s, trans[1] * s, trans[2] * s)
+    cos_i = abs(wi[2])
+    if not (cos_o != 0.0 and p > 0.0 and cos_i > 0.0):
+        return wi, ZERO3, 0.0, ZERO3, False, False, 1.0
+    q = p / cos_i
+    f = (weight[0] * q, weight[1] * q, weight[2] * q)
+    if sel_r:
+        return wi, f, p, weight, True, False, 1.0
+    return wi, f, p, weight, True, True, eta_it
+
+
+@kernel
+def _fresnel_kernel(cos_theta_i, eta, r, cos_t, eta_it, eta_ti):
+    for i in range(cos_theta_i.shape[0]):
+        r[i], cos_t[i], eta_it[i], eta_ti[i] = fr.dielectric(cos_theta_i[i], eta[i])
 
 
 def fresnel(
@@ -28,66 +78,11 @@ def fresnel(
     """Unpolarized dielectric Fresnel reflectance (Mitsuba's ``fresnel``).
 
     cos_theta_i (n,) signed (> 0: outside); eta (n,) relative IOR int/ext.
-    Returns (F, cos_theta_t, eta_it, eta_ti), each (n,): F in [0, 1] (1 under total
-    internal reflection), cos_theta_t the signed cosine of the refracted direction
-    (opposite side to cos_theta_i, 0 under TIR), eta_it the relative IOR in the
-    direction of travel and eta_ti = 1 / eta_it.
+    Returns (F, cos_theta_t, eta_it, eta_ti), each (n,): see :func:`.fresnel.dielectric`.
     """
-    eta = np.asarray(eta, dtype=np.float64)
-    outside = cos_theta_i >= 0.0
-    safe_eta = np.where(eta > 0.0, eta, 1.0)
-    eta_it = np.where(outside, safe_eta, 1.0 / safe_eta)
-    eta_ti = 1.0 / eta_it
-    cos_theta_t_sqr = 1.0 - (1.0 - cos_theta_i * cos_theta_i) * eta_ti * eta_ti
-    cos_i = np.abs(cos_theta_i)
-    cos_t = np.sqrt(np.maximum(0.0, cos_theta_t_sqr))
-    index_matched = safe_eta == 1.0
-    special = index_matched | (cos_i == 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a_s = (cos_i - eta_it * cos_t) / (cos_i + eta_it * cos_t)
-        a_p = (cos_t - eta_it * cos_i) / (cos_t + eta_it * cos_i)
-    r = 0.5 * (a_s * a_s + a_p * a_p)
-    r = np.where(special, np.where(index_matched, 0.0, 1.0), r)
-    r = np.clip(np.where(np.isfinite(r), r, 1.0), 0.0, 1.0)
-    cos_theta_t = -np.copysign(cos_t, cos_theta_i)  # mulsign_neg
-    cos_theta_t = np.where(cos_theta_t_sqr > 0.0, cos_theta_t, 0.0)
-    return r, cos_theta_t, eta_it, eta_ti
-
-
-def refract(w: np.ndarray, cos_theta_t: np.ndarray, eta_ti: np.ndarray) -> np.ndarray:
-    """Refraction about the local normal (Mitsuba's ``refract``), (n, 3)."""
-    return np.column_stack([-eta_ti * w[:, 0], -eta_ti * w[:, 1], cos_theta_t])
-
-
-def sample(
-    refl: np.ndarray,
-    trans: np.ndarray,
-    eta: np.ndarray,
-    wo: np.ndarray,
-    u1: np.ndarray,
-    mode: np.ndarray,
-) -> tuple[np.ndarray, ...]:
-    """Sample the reflection (u1 < F) or the transmission lobe.
-
-    refl, trans (n, 3); eta (n,) int/ext IOR; wo (n, 3); u1 (n,) in [0, 1);
-    mode (n,) int (0 radiance, 1 importance).
-    Returns (wi, f, pdf, weight, valid, transmission, eta_out).
-    """
-    cos_o = wo[:, 2]
-    r_i, cos_theta_t, eta_it, eta_ti = fresnel(cos_o, eta)
-    # u1 < F (Mitsuba: <=): identical in distribution, but never picks a lobe of
-    # probability 0 (u1 = 0 with F = 0).
-    sel_r = u1 < r_i
-    p = np.where(sel_r, r_i, 1.0 - r_i)
-    wi_r = np.column_stack([-wo[:, 0], -wo[:, 1], wo[:, 2]])
-    wi = np.where(sel_r[:, None], wi_r, refract(wo, cos_theta_t, eta_ti))
-    scale = np.where(mode == 0, eta_ti * eta_ti, 1.0)
-    weight = np.where(sel_r[:, None], refl, trans * scale[:, None])
-    cos_i = np.abs(wi[:, 2])
-    valid = (cos_o != 0.0) & (p > 0.0) & (cos_i > 0.0)
-    weight = np.where(valid[:, None], weight, 0.0)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        f = weight * (p / np.where(valid, cos_i, 1.0))[:, None]
-    transmission = valid & ~sel_r
-    eta_out = np.where(transmission, eta_it, 1.0)
-    return wi, f, np.where(valid, p, 0.0), weight, valid, transmission, eta_out
+    c = np.ascontiguousarray(cos_theta_i, dtype=np.float64).reshape(-1)
+    n = c.shape[0]
+    eta = np.ascontiguousarray(np.broadcast_to(eta, (n,)), dtype=np.float64)
+    out = tuple(np.empty(n) for _ in range(4))
+    _fresnel_kernel(c, eta, *out)
+    return out  # type: ignore[return-value]

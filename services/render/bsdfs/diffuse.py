@@ -1,43 +1,40 @@
-"""Smooth diffuse (Lambertian) reflection, Mitsuba 3's ``diffuse`` plugin.
+"""Smooth diffuse (Lambertian) reflection, Mitsuba 3's ``diffuse`` plugin, one lane.
 
-f = R / pi on the front side (wo.z > 0 and wi.z > 0), 0 otherwise; ``sample`` draws
-cosine-weighted directions (concentric map, as Mitsuba's
-``square_to_cosine_hemisphere``), so the sample weight is exactly R. All arrays are
-over k lanes in the local shading frame; two-sidedness is handled by the caller
-(:mod:`mltfarm.services.render.bsdfs`).
+f = R / pi on the front side (wo.z > 0 and wi.z > 0), 0 otherwise; :func:`sample`
+draws cosine-weighted directions (concentric map, as Mitsuba's
+``square_to_cosine_hemisphere``), so the sample weight is exactly R. Directions are in
+the local shading frame; two-sidedness is handled by the dispatch (:mod:`.lanes`).
 """
 
 from __future__ import annotations
 
-import numpy as np
+from ..jit import lane
+from ..warp import INV_PI, cosine_hemisphere
 
-from ..sampling import square_to_cosine_hemisphere
-
-INV_PI = 1.0 / np.pi
-
-
-def eval(refl: np.ndarray, wo: np.ndarray, wi: np.ndarray) -> np.ndarray:
-    """refl (k, 3), wo/wi (k, 3) -> f (k, 3) float64 (no cosine)."""
-    active = (wo[:, 2] > 0.0) & (wi[:, 2] > 0.0)
-    return np.where(active[:, None], refl * INV_PI, 0.0)
+ZERO3 = (0.0, 0.0, 0.0)
 
 
-def pdf(wo: np.ndarray, wi: np.ndarray) -> np.ndarray:
-    """Solid-angle density of :func:`sample`: cos(wi) / pi, (k,) float64."""
-    active = (wo[:, 2] > 0.0) & (wi[:, 2] > 0.0)
-    return np.where(active, wi[:, 2] * INV_PI, 0.0)
+@lane
+def eval(refl, wo, wi):
+    """f(wo, wi) without the cosine, a 3-tuple."""
+    if wo[2] > 0.0 and wi[2] > 0.0:
+        return (refl[0] * INV_PI, refl[1] * INV_PI, refl[2] * INV_PI)
+    return ZERO3
 
 
-def sample(
-    refl: np.ndarray, wo: np.ndarray, u2: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Cosine-hemisphere sampling: refl (k, 3), wo (k, 3), u2 (k, 2) in [0, 1)^2.
+@lane
+def pdf(wo, wi):
+    """Solid-angle density of :func:`sample`: cos(wi) / pi."""
+    if wo[2] > 0.0 and wi[2] > 0.0:
+        return wi[2] * INV_PI
+    return 0.0
 
-    Returns (wi (k, 3), f (k, 3), pdf (k,), weight (k, 3), valid (k,) bool).
-    """
-    wi = square_to_cosine_hemisphere(u2)
-    p = wi[:, 2] * INV_PI
-    valid = (wo[:, 2] > 0.0) & (p > 0.0)
-    f = np.where(valid[:, None], refl * INV_PI, 0.0)
-    weight = np.where(valid[:, None], refl, 0.0)
-    return wi, f, np.where(valid, p, 0.0), weight, valid
+
+@lane
+def sample(refl, wo, u2a, u2b):
+    """Cosine-hemisphere sampling; returns (wi, f, pdf, weight, valid)."""
+    wi = cosine_hemisphere(u2a, u2b)
+    p = wi[2] * INV_PI
+    if not (wo[2] > 0.0 and p > 0.0):
+        return ZERO3, ZERO3, 0.0, ZERO3, False
+    return wi, (refl[0] * INV_PI, refl[1] * INV_PI, refl[2] * INV_PI), p, refl, True
