@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import vecmath as vm
-from .jit import kernel, lane
+from .jit import kernel, lane, scene_lane
 from .scene.compiled import CompiledScene
 
 # pbrt-v4 bounds the float error of a hit point by gamma(n) * sum|p_i|; Mitsuba 3
@@ -54,7 +54,7 @@ def offset_origin(p, ng, w):
     return (p[0] + ng[0] * s, p[1] + ng[1] * s, p[2] + ng[2] * s)
 
 
-@lane
+@scene_lane
 def surface(geo, prim, u, v):
     """Hit point p, unit geometric normal ng and unit shading normal ns of triangle
     ``prim`` at Embree barycentrics (u, v), in float64."""

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import vecmath as vm
-from .jit import lane
+from .jit import scene_lane
 from .scene.compiled import CompiledScene
 
 
@@ -30,7 +30,7 @@ class CameraData(NamedTuple):
     height: int
 
 
-@lane
+@scene_lane
 def raster_ray(cam, px, py):
     """The unit world direction through continuous raster point (px, py)."""
     xc = -(2.0 * px / cam.width - 1.0) * cam.tan_x

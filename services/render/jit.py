@@ -109,6 +109,17 @@ def lane(fn: F) -> F:
     return _njit(**_OPTIONS)(fn)  # type: ignore[no-any-return]
 
 
+def scene_lane(fn: F) -> F:
+    """Compile lane code that takes a scene table (materials, lights, geometry, camera:
+    NamedTuples of arrays) and inline it into its caller at numba's level. A call that
+    passes a table by value moves every field of every array in it (data pointer, shape,
+    strides...); inlined, only the fields it reads remain. Measured on cornell pt: shade
+    ran ~5x slower as calls. Pure scalar lanes stay calls (LLVM inlines the small ones)
+    because numba-level inlining re-types the callee at every call site, which is what
+    compile time is made of."""
+    return _njit(inline="always", **_OPTIONS)(fn)  # type: ignore[no-any-return]
+
+
 def kernel(fn: F) -> F:
     """Compile a loop over lanes (see the module docstring)."""
     return _njit(**_OPTIONS)(fn)  # type: ignore[no-any-return]

@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .jit import lane
+from .jit import lane, scene_lane
 from .scene.compiled import LIGHT_AREA, LIGHT_CONSTANT, LIGHT_POINT, LIGHT_SPOT
 from .vecmath import add, coordinate_system, dot, is_finite3, row, scale, sub, to_world
 from .warp import (
@@ -80,7 +80,7 @@ def triangle_point(v0, e1, e2, b1, b2):
             v0[2] + b1 * e1[2] + b2 * e2[2])  # fmt: skip
 
 
-@lane
+@scene_lane
 def select_light(ld, u_sel):
     """(light, u') with light drawn by power and u' a fresh uniform; (-1, 0) if no light
     has power."""
@@ -89,7 +89,7 @@ def select_light(ld, u_sel):
     return alias_sample(ld.alias_prob, ld.alias_index, u_sel)
 
 
-@lane
+@scene_lane
 def sample_area_point(ld, light, u, u0, u1):
     """A uniform point on area light ``light`` and its unit normal: u picks the triangle
     by area (the first with cdf > u; zero-area triangles have no such u), (u0, u1) the
@@ -116,7 +116,7 @@ def sample_area_point(ld, light, u, u0, u1):
     return p, row(ld.tri_ng, e)
 
 
-@lane
+@scene_lane
 def spot_falloff(ld, light, cos_t):
     """Mitsuba 3's spot profile at cos(angle to the axis) ``cos_t``; 0 for NaN."""
     if not (cos_t > ld.cos_cutoff[light]):
@@ -130,12 +130,12 @@ def spot_falloff(ld, light, cos_t):
     return min(max(ramp, 0.0), 1.0)
 
 
-@lane
+@scene_lane
 def spot_axis(ld, light):
     return (ld.to_world[light, 0, 2], ld.to_world[light, 1, 2], ld.to_world[light, 2, 2])
 
 
-@lane
+@scene_lane
 def emitted_intensity(ld, light, d):
     """Intensity of a point/spot light toward unit world direction d."""
     I = row(ld.radiance, light)
@@ -144,13 +144,13 @@ def emitted_intensity(ld, light, d):
     return I
 
 
-@lane
+@scene_lane
 def _valid_id(ld, light):
     return light >= 0 and light < ld.kind.shape[0]
 
 
 # -- next-event estimation -----------------------------------------------------------------
-@lane
+@scene_lane
 def sample_li(ld, p, u_sel, u0, u1):
     """A light sample for reference point p: (wi, dist, Li, pdf, p_l, n_l, delta, light).
 
@@ -201,7 +201,7 @@ def sample_li(ld, p, u_sel, u0, u1):
     return wi, dist, Li, pdf, p_l, n_l, delta, light
 
 
-@lane
+@scene_lane
 def pdf_li(ld, light, p_ref, p_l, n_l):
     """Solid-angle pdf (selection included) that sample_li from p_ref picks point p_l
     with normal n_l on area light ``light``; 0 for other kinds or degenerate input."""
@@ -217,7 +217,7 @@ def pdf_li(ld, light, p_ref, p_l, n_l):
     return pdf if math.isfinite(pdf) else 0.0
 
 
-@lane
+@scene_lane
 def le_area(ld, light, n_l, w_out):
     """Radiance leaving area light ``light`` (normal n_l) along unit w_out: front only."""
     if _valid_id(ld, light) and dot(n_l, w_out) > 0.0:
@@ -225,7 +225,7 @@ def le_area(ld, light, n_l, w_out):
     return ZERO
 
 
-@lane
+@scene_lane
 def le_env(ld, d):
     """(radiance, pdf) of the environment along escaping unit direction d; the pdf is
     the solid-angle density with which sample_li produces d (selection included)."""
@@ -233,7 +233,7 @@ def le_env(ld, d):
 
 
 # -- emission (light subpaths) ---------------------------------------------------------------
-@lane
+@scene_lane
 def sample_emit_dir(ld, light, n_l, u0, u1):
     """(d, pdf_dir): an emission direction from a point of area/point/spot light
     ``light`` (normal n_l for area lights): cosine about n_l, uniform sphere, uniform
@@ -257,7 +257,7 @@ def sample_emit_dir(ld, light, n_l, u0, u1):
     return ZERO, 0.0
 
 
-@lane
+@scene_lane
 def pdf_emit_dir(ld, light, n_l, w):
     """Solid-angle pdf with which sample_le emits unit w from a point of ``light``."""
     if not _valid_id(ld, light):
@@ -274,7 +274,7 @@ def pdf_emit_dir(ld, light, n_l, w):
     return 0.0
 
 
-@lane
+@scene_lane
 def pdf_emit_pos(ld, light):
     """Density with which sample_le picks its origin, selection included: per area for
     area lights and the environment's disk, a probability for point/spot."""
@@ -289,7 +289,7 @@ def pdf_emit_pos(ld, light):
     return sel
 
 
-@lane
+@scene_lane
 def emitted(ld, light, n_l, w):
     """What a light vertex sends toward unit w: Le for area lights (front side), the
     intensity for point/spot, zero for the environment and light < 0."""
@@ -303,7 +303,7 @@ def emitted(ld, light, n_l, w):
     return ZERO
 
 
-@lane
+@scene_lane
 def sample_le(ld, u_sel, up0, up1, ud0, ud1):
     """An emitted ray: (p, n, d, Le, pdf_pos, pdf_dir, delta_pos, light).
 

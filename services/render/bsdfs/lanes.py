@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 
-from ..jit import lane
+from ..jit import lane, scene_lane
 from ..scene.compiled import CONDUCTOR, DIELECTRIC, DIFFUSE, ROUGHCONDUCTOR
 from ..vecmath import is_finite3, row
 from . import conductor, dielectric, diffuse, roughconductor
@@ -37,20 +37,20 @@ def flip_z(v):
     return (v[0], v[1], -v[2])
 
 
-@lane
+@scene_lane
 def mirrored(mat, m, wo):
     """The lane is mirrored to the front side (see the module docstring)."""
     return mat.twosided[m] and mat.kind[m] != DIELECTRIC and wo[2] < 0.0
 
 
-@lane
+@scene_lane
 def bsdf_is_delta(mat, m):
     """The material's BSDF is a Dirac delta (smooth conductor or dielectric)."""
     kind = mat.kind[m]
     return kind in (CONDUCTOR, DIELECTRIC)
 
 
-@lane
+@scene_lane
 def bsdf_eval(mat, m, wo, wi):
     """f(wo, wi) without the cosine, (r, g, b); 0 for delta materials."""
     if not (is_finite3(wo) and is_finite3(wi)):
@@ -70,7 +70,7 @@ def bsdf_eval(mat, m, wo, wi):
     return f if is_finite3(f) else ZERO3
 
 
-@lane
+@scene_lane
 def bsdf_pdf(mat, m, wo, wi):
     """Solid-angle pdf of :func:`bsdf_sample` choosing wi given wo; 0 for delta
     materials. ``bsdf_pdf(mat, m, wi, wo)`` is the reverse pdf."""
@@ -88,7 +88,7 @@ def bsdf_pdf(mat, m, wo, wi):
     return p if p > 0.0 and math.isfinite(p) else 0.0
 
 
-@lane
+@scene_lane
 def bsdf_sample(mat, m, wo, u1, u2a, u2b, mode):
     """Sample wi given wo: u1 in [0, 1) picks a lobe (dielectric), (u2a, u2b) in
     [0, 1)^2 a direction (diffuse, roughconductor); mode 0 radiance, 1 importance.

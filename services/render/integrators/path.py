@@ -1,149 +1,272 @@
 """A wavefront unidirectional path tracer with next-event estimation and MIS.
 
-One batched Embree call per bounce for all lanes (plus one for shadow rays);
-lanes that terminate are compacted away so every numpy operation runs on live
-lanes only. Semantics follow Mitsuba 3's ``path`` integrator: ``max_depth``
-counts edges, emitters are hit with MIS against light sampling, Russian roulette
-starts at depth 5.
+Per bounce: one Embree ``intersect`` for all live paths, one :func:`shade` kernel
+(emission, next-event estimation, BSDF sampling, Russian roulette) that writes the
+surviving paths compacted and the shadow rays, one Embree ``occluded``, and one
+:func:`add_visible` kernel. Semantics follow Mitsuba 3's ``path`` integrator:
+``max_depth`` counts edges, emitters are hit with MIS against light sampling,
+Russian roulette starts at depth 5.
+
+Every random number is ``uniform(key, sample * DIMS + dim)`` with the dimension
+layout :class:`Dim` / :class:`Bounce`, so a sample's path depends only on the unit's
+key and the sample's index, not on the batch it is traced in.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntEnum
+from typing import NamedTuple
 
 import numpy as np
 
-from .. import bsdfs
-from ..accel import Accel, offset_ray_origin
-from ..camera import Camera
+from .. import vecmath as vm
+from ..accel import Accel, offset_origin, segment, surface
+from ..bsdfs import RADIANCE, bsdf_eval, bsdf_is_delta, bsdf_pdf, bsdf_sample
+from ..camera import Camera, raster_ray
 from ..film import Film
+from ..jit import kernel, lane, scene_lane
+from ..light_lanes import le_area, le_env, pdf_li, sample_li
 from ..lights import LightSampler
-from ..sampling import power_heuristic
 from ..scene.compiled import CompiledScene
-from .common import RADIANCE, Frame, SceneContext
+from ..streams import uniform
+from ..warp import power_heuristic
+from .common import SceneContext
 
 RR_DEPTH = 5
+BATCH = 1 << 17
+
+
+class Dim(IntEnum):
+    """A sample's dimensions: the pixel jitter, then one :class:`Bounce` block per bounce."""
+
+    PIXEL_X = 0
+    PIXEL_Y = 1
+    BOUNCES = 2
+
+
+class Bounce(IntEnum):
+    """The dimensions of one bounce's block."""
+
+    LIGHT_SELECT = 0
+    LIGHT_U0 = 1
+    LIGHT_U1 = 2
+    BSDF_LOBE = 3
+    BSDF_U0 = 4
+    BSDF_U1 = 5
+    ROULETTE = 6
+    COUNT = 7
+
+
+def sample_dims(max_depth: int) -> int:
+    return int(Dim.BOUNCES) + int(Bounce.COUNT) * max_depth
+
+
+class Paths(NamedTuple):
+    """The loop state, one row per live path (compacted after every bounce)."""
+
+    slot: np.ndarray  # (k,) int64 row of the batch's L that this path adds to
+    sample: np.ndarray  # (k,) int64 global sample index (the stream position)
+    d: np.ndarray  # (k, 3) float64 unit direction of the ray to trace
+    o32: np.ndarray  # (k, 3) float32 the ray's offset origin, for Embree
+    d32: np.ndarray  # (k, 3) float32 d, for Embree
+    beta: np.ndarray  # (k, 3) float64 path throughput
+    prev_pdf: np.ndarray  # (k,) float64 solid-angle pdf of the BSDF sample that made d
+    prev_delta: np.ndarray  # (k,) bool that sample was specular (or d is a camera ray)
+    prev_p: np.ndarray  # (k, 3) float64 the vertex the ray leaves (light-pdf MIS)
+
+
+class Shadows(NamedTuple):
+    """Next-event shadow rays of one bounce and what each adds if unblocked."""
+
+    slot: np.ndarray  # (k,) int64
+    o32: np.ndarray  # (k, 3) float32
+    d32: np.ndarray  # (k, 3) float32
+    tmax: np.ndarray  # (k,) float32
+    L: np.ndarray  # (k, 3) float64 the unoccluded contribution beta f cos Li w / pdf
+
+
+def _paths(n: int) -> Paths:
+    z3 = np.zeros((n, 3))
+    return Paths(np.zeros(n, np.int64), np.zeros(n, np.int64), z3, np.zeros((n, 3), np.float32),
+                 np.zeros((n, 3), np.float32), z3.copy(), np.zeros(n), np.zeros(n, bool),
+                 z3.copy())  # fmt: skip
+
+
+def _shadows(n: int) -> Shadows:
+    f3 = np.float32
+    return Shadows(np.zeros(n, np.int64), np.zeros((n, 3), f3), np.zeros((n, 3), f3),
+                   np.zeros(n, f3), np.zeros((n, 3)))  # fmt: skip
+
+
+@lane
+def _put(a, i, v):
+    a[i, 0], a[i, 1], a[i, 2] = v[0], v[1], v[2]
+
+
+@kernel
+def camera_rays(cam, key, dims, s0, n_pix, P):
+    """Start one path per sample s0 + i, i < P.slot.shape[0], at its pixel."""
+    for i in range(P.slot.shape[0]):
+        s = s0 + i
+        base = np.uint64(s) * np.uint64(dims)
+        px = (s % n_pix) % cam.width + uniform(key, base + np.uint64(Dim.PIXEL_X))
+        py = (s % n_pix) // cam.width + uniform(key, base + np.uint64(Dim.PIXEL_Y))
+        d = raster_ray(cam, px, py)
+        P.slot[i], P.sample[i] = i, s
+        _put(P.d, i, d)
+        _put(P.o32, i, (cam.o[0], cam.o[1], cam.o[2]))
+        _put(P.d32, i, d)
+        _put(P.beta, i, (1.0, 1.0, 1.0))
+        P.prev_pdf[i], P.prev_delta[i] = 1.0, True
+        _put(P.prev_p, i, (cam.o[0], cam.o[1], cam.o[2]))
+
+
+@scene_lane
+def _emitted(ld, has_env, geo, prim, d, p, ng, prev_pdf, prev_delta, prev_p):
+    """Light reaching the path's previous vertex along d: the environment on a miss, an
+    area emitter on a hit, MIS-weighted against having sampled it by NEE."""
+    if prim < 0:
+        if not has_env:
+            return (0.0, 0.0, 0.0)
+        Le, pdf_env = le_env(ld, d)
+        w = 1.0 if prev_delta else power_heuristic(prev_pdf, pdf_env)
+        return vm.scale(Le, w)
+    li = geo.light[prim]
+    if li < 0:
+        return (0.0, 0.0, 0.0)
+    Le = le_area(ld, li, ng, vm.neg(d))
+    w = 1.0 if prev_delta else power_heuristic(prev_pdf, pdf_li(ld, li, prev_p, p, ng))
+    return vm.scale(Le, w)
+
+
+@scene_lane
+def _next_event(ld, mat, m, p, ng, s, t, ns, wo, beta, u_sel, u0, u1):
+    """NEE toward one sampled light point: the contribution if unblocked and the shadow
+    ray (origin, direction, tmax); a zero contribution means no ray."""
+    wi_w, dist, Li, pdf, p_l, n_l, delta, _ = sample_li(ld, p, u_sel, u0, u1)
+    zero = (0.0, 0.0, 0.0)
+    if not (pdf > 0.0) or vm.max3(Li) <= 0.0:
+        return zero, zero, zero, 0.0
+    wi = vm.to_local(s, t, ns, wi_w)
+    if wi[2] == 0.0:
+        return zero, zero, zero, 0.0
+    f = bsdf_eval(mat, m, wo, wi)
+    if vm.max3(f) <= 0.0:
+        return zero, zero, zero, 0.0
+    w = 1.0 if delta else power_heuristic(pdf, bsdf_pdf(mat, m, wo, wi))
+    c = vm.scale(vm.mul(vm.mul(beta, f), Li), abs(wi[2]) * w / pdf)
+    on_surface = not delta and dist != np.inf
+    o, d, tmax = segment(p, ng, p_l, n_l, on_surface)
+    return c, o, d, tmax
+
+
+@kernel
+def shade(geo, mat, ld, has_env, has_lights, key, dims, depth, max_depth,
+          prim, hu, hv, P, Q, S, L, counts):  # fmt: skip
+    """One bounce of every path in P (Embree's hits in prim, hu, hv): adds emission to
+    L, writes the surviving paths to Q (compacted) and the shadow rays to S.
+    counts: (3,) int64 out: paths in Q, rays in S, surfaces hit."""
+    nq = ns_ = hits = 0
+    for i in range(prim.shape[0]):
+        k = prim[i]
+        if k >= 0 and geo.degenerate[k]:
+            k = -1
+        slot, d, beta = P.slot[i], vm.row(P.d, i), vm.row(P.beta, i)
+        p, ng, n_s = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+        if k >= 0:
+            hits += 1
+            p, ng, n_s = surface(geo, k, float(hu[i]), float(hv[i]))
+        Le = _emitted(ld, has_env, geo, k, d, p, ng, P.prev_pdf[i], P.prev_delta[i],
+                      vm.row(P.prev_p, i))  # fmt: skip
+        for c in range(3):
+            L[slot, c] += beta[c] * Le[c]
+        if k < 0 or depth + 1 >= max_depth:
+            continue
+        base = np.uint64(P.sample[i]) * np.uint64(dims) + np.uint64(
+            Dim.BOUNCES + Bounce.COUNT * depth
+        )
+        m = geo.material[k]
+        s, t = vm.coordinate_system(n_s)
+        wo = vm.to_local(s, t, n_s, vm.neg(d))
+        if has_lights and not bsdf_is_delta(mat, m):
+            u_sel = uniform(key, base + np.uint64(Bounce.LIGHT_SELECT))
+            u0 = uniform(key, base + np.uint64(Bounce.LIGHT_U0))
+            u1 = uniform(key, base + np.uint64(Bounce.LIGHT_U1))
+            c3, o, dl, tmax = _next_event(ld, mat, m, p, ng, s, t, n_s, wo, beta, u_sel, u0, u1)
+            if vm.max3(c3) > 0.0:
+                S.slot[ns_], S.tmax[ns_] = slot, tmax
+                _put(S.o32, ns_, o)
+                _put(S.d32, ns_, dl)
+                _put(S.L, ns_, c3)
+                ns_ += 1
+        u_lobe = uniform(key, base + np.uint64(Bounce.BSDF_LOBE))
+        u0 = uniform(key, base + np.uint64(Bounce.BSDF_U0))
+        u1 = uniform(key, base + np.uint64(Bounce.BSDF_U1))
+        wi, _, pdf, weight, delta, _, _, valid = bsdf_sample(mat, m, wo, u_lobe, u0, u1, RADIANCE)
+        beta = vm.mul(beta, weight)
+        if not valid or not (vm.max3(beta) > 0.0):
+            continue
+        if depth + 1 >= RR_DEPTH:
+            q = min(vm.max3(beta), 0.95)
+            if uniform(key, base + np.uint64(Bounce.ROULETTE)) >= q:
+                continue
+            beta = vm.scale(beta, 1.0 / q)
+        wi_w = vm.to_world(s, t, n_s, wi)
+        Q.slot[nq], Q.sample[nq] = slot, P.sample[i]
+        _put(Q.d, nq, wi_w)
+        _put(Q.o32, nq, offset_origin(p, ng, wi_w))
+        _put(Q.d32, nq, wi_w)
+        _put(Q.beta, nq, beta)
+        Q.prev_pdf[nq], Q.prev_delta[nq] = pdf, delta
+        _put(Q.prev_p, nq, p)
+        nq += 1
+    counts[0], counts[1], counts[2] = nq, ns_, hits
+
+
+@kernel
+def add_visible(S, n, occluded, L):
+    """Add each shadow ray's contribution where Embree found it unblocked (-1)."""
+    for i in range(n):
+        if occluded[i] != 0:
+            slot = S.slot[i]
+            for c in range(3):
+                L[slot, c] += S.L[i, c]
+
+
+def trace_paths(ctx: SceneContext, s0: int, n: int, key: np.uint64, max_depth: int
+                ) -> tuple[np.ndarray, int]:  # fmt: skip
+    """Radiance estimates of samples s0 .. s0 + n: L (n, 3) float64 (may hold non-finite
+    values, which the film rejects and counts) and the number of surfaces hit."""
+    accel, lights = ctx.accel, ctx.lights
+    dims = sample_dims(max_depth)
+    L = np.zeros((n, 3))
+    P, Q, S = _paths(n), _paths(n), _shadows(n)
+    counts = np.zeros(3, np.int64)
+    camera_rays(ctx.camera.data, key, dims, s0, ctx.camera.n_pixels, P)
+    k, vertices = n, 0
+    mat, ld, geo = ctx.scene.materials.kernel_data, lights.kernel_data, accel.geo
+    has_env, has_lights = bool(lights.env_ids.size), not lights.empty
+    for depth in range(max_depth):
+        hit = accel.run(P.o32[:k], P.d32[:k], None, "INTERSECT")
+        prim, hu, hv = hit["primID"], hit["u"], hit["v"]  # type: ignore[index]
+        shade(geo, mat, ld, has_env, has_lights, key, dims, depth, max_depth,
+              prim, hu, hv, P, Q, S, L, counts)  # fmt: skip
+        k, m, hits = (int(c) for c in counts)
+        vertices += hits
+        if m:
+            occ = accel.run(S.o32[:m], S.d32[:m], S.tmax[:m], "OCCLUDED")
+            add_visible(S, m, np.asarray(occ), L)
+        if k == 0:
+            break
+        P, Q = Q, P
+    return L, vertices
 
 
 @dataclass
 class PathStats:
     samples: int = 0
     vertices: int = 0
-
-
-def trace_paths(
-    ctx: SceneContext, pixel: np.ndarray, rng: np.random.Generator, max_depth: int
-) -> tuple[np.ndarray, int]:
-    """Radiance estimates for one camera sample per lane.
-
-    pixel: (n,) int64 pixel indices. Returns L (n, 3) float64 (may contain
-    non-finite values, which the film rejects) and the number of path vertices.
-    """
-    accel, lights, mt = ctx.accel, ctx.lights, ctx.scene.materials
-    n = pixel.shape[0]
-    o, d = ctx.camera.generate_rays(pixel, rng.random((n, 2)))
-
-    # ---- loop state (one row per live lane) -------------------------------------------
-    lane = np.arange(n)  # (k,) index of each live lane into the output
-    L = np.zeros((n, 3))  # (n, 3) accumulated radiance, indexed by lane id
-    beta = np.ones((n, 3))  # (k, 3) path throughput
-    prev_pdf = np.ones(n)  # (k,) solid-angle pdf of the BSDF sample that made d
-    prev_delta = np.ones(n, bool)  # (k,) that sample was specular (or it is the camera ray)
-    prev_p = o.copy()  # (k, 3) origin of the current ray (for light-pdf MIS)
-    vertices = 0
-    # ---------------------------------------------------------------------------------
-
-    for depth in range(max_depth):
-        hit = accel.intersect(o, d)
-        vertices += int(np.count_nonzero(hit.valid))
-
-        # Escaped rays pick up the environment, weighted against light sampling.
-        miss = ~hit.valid
-        if np.any(miss) and lights.env_ids.size:
-            Le, pdf_env = lights.le_env(d[miss])
-            w = np.where(prev_delta[miss], 1.0, power_heuristic(prev_pdf[miss], pdf_env))
-            L[lane[miss]] += beta[miss] * Le * w[:, None]
-
-        # Emitters hit by the ray.
-        emit = hit.valid & (hit.light >= 0)
-        if np.any(emit):
-            li = hit.light[emit].astype(np.int64)
-            Le = lights.le_area(li, hit.ng[emit], -d[emit])
-            pdf_l = lights.pdf_li(li, prev_p[emit], hit.p[emit], hit.ng[emit])
-            w = np.where(prev_delta[emit], 1.0, power_heuristic(prev_pdf[emit], pdf_l))
-            L[lane[emit]] += beta[emit] * Le * w[:, None]
-
-        if depth + 1 >= max_depth:
-            break
-        keep = hit.valid
-        lane, beta, d = lane[keep], beta[keep], d[keep]
-        p, ng, ns, mid = hit.p[keep], hit.ng[keep], hit.ns[keep], hit.material[keep]
-        k = lane.shape[0]
-        if k == 0:
-            break
-        u = rng.random((k, 6))
-        frame = Frame(ns)
-        wo = frame.to_local(-d)
-        delta = mt.is_delta[mid]
-
-        # Next-event estimation toward a light (skipped for delta BSDFs).
-        nee = ~delta
-        if not lights.empty and np.any(nee):
-            L_nee = _next_event(ctx, p[nee], ng[nee], frame, nee, wo[nee], mid[nee], u[nee, :3])
-            L[lane[nee]] += beta[nee] * L_nee
-
-        # BSDF sampling for the next bounce.
-        bs = bsdfs.sample(mt, mid, wo, u[:, 3], u[:, 4:6], RADIANCE)
-        beta = beta * bs.weight
-        wi = frame.to_world(bs.wi)
-        alive = bs.valid & (beta.max(axis=1) > 0)
-        if depth + 1 >= RR_DEPTH:
-            q = np.minimum(beta.max(axis=1), 0.95)
-            survive = rng.random(k) < q
-            beta = beta / np.where(survive, q, 1.0)[:, None]
-            alive &= survive
-        lane, beta, wi = lane[alive], beta[alive], wi[alive]
-        p, ng = p[alive], ng[alive]
-        prev_pdf, prev_delta, prev_p = bs.pdf[alive], bs.delta[alive], p
-        o, d = offset_ray_origin(p, ng, wi), wi
-        if lane.shape[0] == 0:
-            break
-    return L, vertices
-
-
-def _next_event(
-    ctx: SceneContext,
-    p: np.ndarray,
-    ng: np.ndarray,
-    frame: Frame,
-    sel: np.ndarray,
-    wo: np.ndarray,
-    mid: np.ndarray,
-    u: np.ndarray,
-) -> np.ndarray:
-    """Light-sampled direct radiance with MIS; (k, 3). u: (k, 3) uniforms.
-
-    ``frame`` holds the shading frames of all lanes; ``sel`` picks this call's lanes.
-    """
-    mt = ctx.scene.materials
-    ls = ctx.lights.sample_li(p, u[:, 0], u[:, 1:3])
-    axes = (frame.s, frame.t, frame.n)
-    wi = np.column_stack([np.einsum("ij,ij->i", ls.wi, f[sel]) for f in axes])
-    f = bsdfs.eval(mt, mid, wo, wi, RADIANCE)
-    ok = (ls.pdf > 0) & (f.max(axis=1) > 0) & (ls.Li.max(axis=1) > 0) & (wi[:, 2] != 0)
-    out = np.zeros_like(p)
-    if not np.any(ok):
-        return out
-    q_ng = np.where((ls.delta | (ls.dist == np.inf))[:, None], 0.0, ls.n)
-    vis = np.zeros(p.shape[0], bool)
-    vis[ok] = ctx.accel.visible(p[ok], ng[ok], ls.p[ok], q_ng[ok])
-    ok &= vis
-    pdf_bsdf = bsdfs.pdf(mt, mid, wo, wi)
-    w = np.where(ls.delta, 1.0, power_heuristic(ls.pdf, pdf_bsdf))
-    safe_pdf = np.where(ok, ls.pdf, 1.0)
-    val = f * np.abs(wi[:, 2:3]) * ls.Li * (w / safe_pdf)[:, None]
-    out[ok] = val[ok]
-    return out
 
 
 def render_samples(
@@ -153,17 +276,18 @@ def render_samples(
     sample_end: int,
     rng: np.random.Generator,
     max_depth: int,
-    batch: int = 1 << 17,
+    batch: int = BATCH,
 ) -> PathStats:
-    """Trace samples [begin, end) of the (spp x pixels) index space into film."""
+    """Trace samples [begin, end) of the (spp x pixels) index space into film. The
+    unit's stream key is the first draw of ``rng``."""
     stats = PathStats()
+    key = np.uint64(rng.integers(0, 2**63 - 1, dtype=np.int64))
     n_pix = ctx.camera.n_pixels
     for b0 in range(sample_begin, sample_end, batch):
-        b1 = min(b0 + batch, sample_end)
-        pixel = np.arange(b0, b1, dtype=np.int64) % n_pix
-        L, nv = trace_paths(ctx, pixel, rng, max_depth)
-        film.add(pixel, L)
-        stats.samples += b1 - b0
+        n = min(batch, sample_end - b0)
+        L, nv = trace_paths(ctx, b0, n, key, max_depth)
+        film.add(np.arange(b0, b0 + n, dtype=np.int64) % n_pix, L)
+        stats.samples += n
         stats.vertices += nv
     return stats
 
