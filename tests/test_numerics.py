@@ -14,6 +14,7 @@ from __future__ import annotations
 import mlt_helpers as mh
 import numpy as np
 import pytest
+
 from mltfarm.services.render import kernel
 from mltfarm.services.render.integrators import bdpt, mlt_common
 from mltfarm.services.render.integrators import path as pt_module
@@ -164,11 +165,12 @@ def test_pt_film_rejects_and_counts_injected_nonfinite_radiance(monkeypatch):
     orig = pt_module.trace_paths
     injected = [0]
 
-    def poisoned(ctx, pixel, rng, max_depth):
-        L, nv = orig(ctx, pixel, rng, max_depth)
+    def poisoned(ctx, s0, n, key, max_depth):
+        L, nv = orig(ctx, s0, n, key, max_depth)
         L = L.copy()
-        bad = pixel % 7 == 0
-        L[bad, 1] = np.where(pixel[bad] % 2 == 0, np.nan, np.inf)
+        sample = np.arange(s0, s0 + n)
+        bad = sample % 7 == 0
+        L[bad, 1] = np.where(sample[bad] % 2 == 0, np.nan, np.inf)
         injected[0] += int(bad.sum())
         return L, nv
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import time
 from collections.abc import Callable
 from functools import cache
 from pathlib import Path
@@ -102,6 +101,7 @@ if _PackageLocator not in caching.CacheImpl._locator_classes:
     caching.CacheImpl._locator_classes.insert(0, _PackageLocator)
 
 _njit: Any = numba.njit  # `_nrt` is a real but untyped option
+KERNELS: list[Any] = []  # every @kernel dispatcher, for compile_report
 
 
 def lane(fn: F) -> F:
@@ -122,14 +122,15 @@ def scene_lane(fn: F) -> F:
 
 def kernel(fn: F) -> F:
     """Compile a loop over lanes (see the module docstring)."""
-    return _njit(**_OPTIONS)(fn)  # type: ignore[no-any-return]
+    d = _njit(**_OPTIONS)(fn)
+    KERNELS.append(d)
+    return d  # type: ignore[no-any-return]
 
 
-def compile_report(started: float, dispatchers: list[Any]) -> dict[str, float | int]:
-    """How many kernels were compiled now or loaded from the cache, and how long it took."""
+def compile_counts() -> tuple[int, int]:
+    """(compiled, loaded from the cache) kernel specializations in this process so far."""
     compiled = loaded = 0
-    for d in dispatchers:
-        st = d.stats
-        compiled += sum(st.cache_misses.values())
-        loaded += sum(st.cache_hits.values())
-    return {"compiled": compiled, "loaded": loaded, "seconds": time.perf_counter() - started}
+    for d in KERNELS:
+        compiled += sum(d.stats.cache_misses.values())
+        loaded += sum(d.stats.cache_hits.values())
+    return compiled, loaded

@@ -10,11 +10,12 @@ and reduces in unit order reproduces the single-machine image bit for bit.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from . import integrators
+from . import integrators, jit
 from .accel import ACCEL_CACHE
 from .integrators import path as pt
 from .integrators.common import SceneContext
@@ -36,7 +37,7 @@ __all__ = [
     "MAX_SAMPLES_PER_UNIT", "BootstrapPart", "NoLightError", "Normalization", "Plan",
     "Record", "RenderSettings", "UnitResult", "UnsupportedError", "assemble", "context",
     "finish_bootstrap", "fit_to_time", "load_job_scene", "merge_films", "plan",
-    "run_bootstrap", "run_unit", "timing_summary", "unit_rng",
+    "run_bootstrap", "run_unit", "timing_summary", "unit_rng", "warm_up",
 ]  # fmt: skip
 
 
@@ -180,3 +181,38 @@ def fit_to_time(scene: CompiledScene, s: RenderSettings, seconds: float, workers
     return integrators.get(s.integrator).fit_to_time(
         context(scene, s), s, seconds, workers, probe_seconds
     )
+
+
+# -- compiled kernels ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class WarmUp:
+    """What :func:`warm_up` did: kernel specializations compiled now or loaded from the
+    numba cache (:func:`~.jit.cache_dir`), and the wall time it took."""
+
+    compiled: int
+    loaded: int
+    seconds: float
+
+    def describe(self) -> str:
+        if self.compiled:
+            return f"compiled {self.compiled} render kernels in {self.seconds:.1f} s " \
+                   f"(cached in {jit.cache_dir()}; later starts load them)"  # fmt: skip
+        return f"loaded {self.loaded} render kernels from the cache in {self.seconds:.1f} s"
+
+
+def warm_up() -> WarmUp:
+    """Compile (first run after an install or an upgrade) or load every render kernel by
+    running each integrator once on a tiny built-in scene, so that no task pays for it."""
+    t0 = time.perf_counter()
+    c0, l0 = jit.compile_counts()
+    scene = load_job_scene("cornell")
+    tiny = {"width": 8, "height": 8, "seed": 1, "spp": 1, "mpp": 1.0, "bootstrap": 4096,
+            "chains": 64}  # fmt: skip
+    for name in integrators.names():
+        s = RenderSettings(integrator=name, **tiny)  # type: ignore[arg-type]
+        pl = plan(scene, s)
+        parts = [run_bootstrap(scene, s, a, b) for a, b in pl.bootstrap_ranges]
+        norm = finish_bootstrap(scene, s, parts)
+        run_unit(scene, s, 0, norm)
+    c1, l1 = jit.compile_counts()
+    return WarmUp(c1 - c0, l1 - l0, time.perf_counter() - t0)

@@ -238,7 +238,3 @@ def _sample_le_lanes(ld, u_sel, u_pos, u_dir, p, nrm, d, Le, pdf_pos, pdf_dir, d
         pdf_dir[i] = r[5]
         delta[i] = r[6]
         light[i] = r[7]
-
-
-KERNELS = (_sample_li_lanes, _pdf_li_lanes, _le_area_lanes, _le_env_lanes,
-           _emitted_intensity_lanes, _sample_le_lanes)  # fmt: skip
