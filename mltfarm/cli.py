@@ -179,14 +179,16 @@ _MUTATION_FLAGS = (
 
 
 def _settings(args: argparse.Namespace, **extra: Any):
-    from mltfarm.services.settings import FarmSettings
+    from mltfarm.services.settings import FarmSettings, export_numba_cache_dir
 
     kw: dict[str, Any] = dict(extra)
     if getattr(args, "redis", None):
         kw["redis_url"] = args.redis
     if getattr(args, "storage", None):
         kw["storage_dir"] = args.storage
-    return FarmSettings(**kw)
+    fs = FarmSettings(**kw)
+    export_numba_cache_dir(fs)  # before any kernel process is spawned
+    return fs
 
 
 def _logging(level: str) -> None:
@@ -269,6 +271,7 @@ def cmd_render(args: argparse.Namespace) -> int:
             workers=args.workers,
             settings=_settings(args),
             on_progress=None if args.quiet else progress,
+            on_status=None if args.quiet else (lambda m: print(m, file=sys.stderr, flush=True)),
         )
     finally:
         bar.close()

@@ -61,10 +61,20 @@ def render_local(
     settings: FarmSettings | None = None,
     on_progress: Callable[[Job], None] | None = None,
     poll: float = 0.2,
+    on_status: Callable[[str], None] | None = None,
 ) -> LocalResult:
+    """Render one job on an embedded farm. ``on_status`` hears what takes time before the
+    first task: compiling the render kernels (the first run after an install or upgrade)
+    or loading them from the cache."""
     fs = settings or FarmSettings()
     kernel = load_kernel(fs.kernel_module)
     t0 = time.perf_counter()
+    say = on_status or (lambda _msg: None)
+    warm = getattr(kernel, "warm_up", None)
+    if params.time_budget and callable(warm):
+        # fit_to_time probes this machine's speed: compile first, or the probe times numba
+        say("preparing the render kernels (compiled once after an install)...")
+        say(f"kernels: {warm().describe()}")
     scene, s, plan = prepare(kernel, source, params, fs, workers)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -74,7 +84,12 @@ def render_local(
     stop = threading.Event()
     from mltfarm.worker.agent import WorkerAgent  # local farm = same worker code, in-process
 
-    agent = WorkerAgent(backend, fs, procs=workers or os.cpu_count() or 1, worker_id="local")
+    def ready(slot: int, what: str) -> None:
+        if slot == 0:
+            say(f"kernels: {what}")
+
+    agent = WorkerAgent(backend, fs, procs=workers or os.cpu_count() or 1, worker_id="local",
+                        on_ready=ready)  # fmt: skip
     threads: list[threading.Thread] = []
     try:
         storage = Storage(tmp)
@@ -87,6 +102,8 @@ def render_local(
             th = threading.Thread(target=target, args=(stop,), daemon=True)
             th.start()
             threads.append(th)
+        if not (params.time_budget and callable(warm)):
+            say("preparing the render kernels (compiled once after an install)...")
         agent.start()
         while True:
             j = backend.get_job(job.id)

@@ -6,6 +6,7 @@ One object is shared by the API, scheduler, merger, workers and the CLI. Times a
 from __future__ import annotations
 
 import importlib
+import os
 from functools import lru_cache
 from pathlib import Path
 from types import ModuleType
@@ -29,6 +30,10 @@ class FarmSettings(BaseSettings):
     result_store: Literal["file", "redis"] = "file"
     api_token: str | None = None
     kernel_module: str = DEFAULT_KERNEL
+    # Where compiled render kernels are kept (exported as MLTFARM_NUMBA_CACHE_DIR to the
+    # kernel processes); None: the user cache (~/.cache/mltfarm/numba).
+    numba_cache_dir: Path | None = None
+    kernel_warmup_timeout_seconds: float = Field(1800.0, gt=0.0)
 
     # queue semantics
     lease_seconds: float = Field(30.0, gt=0.0, le=60.0)
@@ -103,3 +108,9 @@ def get_settings() -> FarmSettings:
 def load_kernel(module: str | None = None) -> ModuleType:
     """The render kernel module (``MLTFARM_KERNEL_MODULE`` overrides it, e.g. in tests)."""
     return importlib.import_module(module or get_settings().kernel_module)
+
+
+def export_numba_cache_dir(settings: FarmSettings) -> None:
+    """Make this process and the kernel processes it spawns use the farm's kernel cache."""
+    if settings.numba_cache_dir is not None:
+        os.environ["MLTFARM_NUMBA_CACHE_DIR"] = str(settings.numba_cache_dir)

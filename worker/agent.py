@@ -15,6 +15,7 @@ import secrets
 import socket
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from mltfarm.services.queue.base import TRANSIENT, Backend, ClaimedTask, Outcome
@@ -33,6 +34,7 @@ class WorkerAgent:
         settings: FarmSettings,
         procs: int | None = None,
         worker_id: str | None = None,
+        on_ready: Callable[[int, str], None] | None = None,
     ) -> None:
         self.backend = backend
         self.settings = settings
@@ -47,6 +49,8 @@ class WorkerAgent:
         self._draining = threading.Event()
         self._hard = threading.Event()
         self._done = threading.Event()
+        self._warm_lock = threading.Lock()
+        self._on_ready = on_ready  # (slot, what its kernel process did to get ready)
         self.current: list[ClaimedTask | None] = [None] * self.procs
         self.stats = {"tasks_done": 0, "tasks_failed": 0, "stale": 0, "handed_back": 0}
         self._threads: list[threading.Thread] = []
@@ -156,9 +160,17 @@ class WorkerAgent:
     def _slot(self, i: int) -> None:
         ex = Executor(self.storage.spec(), self.settings.kernel_module)
         try:
-            ex.start()
+            # One slot at a time: the first compiles the kernels into the shared cache, the
+            # others then load them in a second instead of compiling them again beside it.
+            with self._warm_lock:
+                ex.start()
+                ready = ex.wait_ready(self.settings.kernel_warmup_timeout_seconds)
+            log.info("slot %d: %s", i, ready.get("warm", "ready"))
+            if self._on_ready is not None:
+                self._on_ready(i, str(ready.get("warm", "ready")))
         except Exception:
             log.exception("slot %d: cannot start an executor process", i)
+            ex.kill()
             return
         consumer = f"{self.id}/{i}"
         try:

@@ -125,7 +125,11 @@ def _child_main(conn, storage: dict[str, Any], kernel_module: str) -> None:
 
     threading.Thread(target=watchdog, daemon=True).start()
     runner = TaskRunner(storage, kernel_module)
-    conn.send({"ready": True, "pid": os.getpid()})
+    # Compile or load the render kernels before the first task, so no task (and no lease)
+    # pays for it; a kernel without warm_up (the farm tests' fake) is ready at once.
+    warm = getattr(runner.kernel, "warm_up", None)
+    report = warm().describe() if callable(warm) else "no kernels to prepare"
+    conn.send({"ready": True, "pid": os.getpid(), "warm": report})
     while True:
         try:
             req = conn.recv()
@@ -163,6 +167,26 @@ class Executor:
     def submit(self, req: dict[str, Any]) -> None:
         self.ensure()
         self.conn.send(req)
+
+    def wait_ready(self, timeout: float) -> dict[str, Any]:
+        """The child's ready message (sent once its kernels are compiled or loaded).
+
+        Raises ``EOFError`` if the child died, ``TimeoutError`` after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"the kernel process was not ready after {timeout:g} s")
+            if not self.conn.poll(min(left, 1.0)):
+                if not self.proc.is_alive():
+                    raise EOFError(self._exit_message())
+                continue
+            try:
+                msg = self.conn.recv()
+            except (EOFError, OSError) as e:
+                raise EOFError(self._exit_message()) from e
+            if "ready" in msg:
+                return msg
 
     def poll(self, timeout: float) -> dict[str, Any] | None:
         """The next reply within timeout (skipping the ready message), else None.
