@@ -13,7 +13,7 @@ import math
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -208,6 +208,7 @@ class Accel:
     def intersect(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray | None = None) -> Hit:
         """Closest hits of rays o + t d, d unit. o, d: (n, 3) float64."""
         n = o.shape[0]
+        out: Any
         if n == 0:
             o = d = np.zeros((0, 3))
             out = {"primID": np.zeros(0, np.int32), "u": np.zeros(0, np.float32),
@@ -217,10 +218,10 @@ class Accel:
         valid, t, prim = np.empty(n, bool), np.empty(n), np.empty(n, np.int64)
         p, ng, ns = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
         mat, light = np.empty(n, np.int32), np.empty(n, np.int32)
-        u, v = out["u"], out["v"]  # type: ignore[index]
+        u, v = out["u"], out["v"]
         o64 = np.ascontiguousarray(o, dtype=np.float64)
         d64 = np.ascontiguousarray(d, dtype=np.float64)
-        _hits(self.geo, o64, d64, out["primID"], u, v, valid, t, prim, p, ng, ns, mat, light)  # type: ignore[index]
+        _hits(self.geo, o64, d64, out["primID"], u, v, valid, t, prim, p, ng, ns, mat, light)
         bary = np.column_stack([u, v]).astype(np.float64)
         return Hit(valid, t, prim, p, ng, ns, bary, mat, light, self.scene)
 

@@ -106,7 +106,7 @@ KERNELS: list[Any] = []  # every @kernel dispatcher, for compile_report
 
 def lane(fn: F) -> F:
     """Compile one lane's scalar code (see the module docstring)."""
-    return _njit(**_OPTIONS)(fn)  # type: ignore[no-any-return]
+    return _njit(**_OPTIONS)(fn)
 
 
 def scene_lane(fn: F) -> F:
@@ -117,14 +117,14 @@ def scene_lane(fn: F) -> F:
     ran ~5x slower as calls. Pure scalar lanes stay calls (LLVM inlines the small ones)
     because numba-level inlining re-types the callee at every call site, which is what
     compile time is made of."""
-    return _njit(inline="always", **_OPTIONS)(fn)  # type: ignore[no-any-return]
+    return _njit(inline="always", **_OPTIONS)(fn)
 
 
 def kernel(fn: F) -> F:
     """Compile a loop over lanes (see the module docstring)."""
     d = _njit(**_OPTIONS)(fn)
     KERNELS.append(d)
-    return d  # type: ignore[no-any-return]
+    return d
 
 
 def compile_counts() -> tuple[int, int]:

@@ -93,7 +93,7 @@ class Record:
         if counts is not None:
             arrays["__counts_keys"] = np.array(sorted(counts), dtype=str)
             arrays["__counts_vals"] = np.array([counts[k] for k in sorted(counts)], np.float64)
-        np.savez(buf, **arrays)
+        np.savez(buf, **arrays)  # type: ignore[arg-type]
         return buf.getvalue()
 
     @classmethod

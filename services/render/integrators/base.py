@@ -35,8 +35,11 @@ class Traits:
 
 
 class Integrator(Protocol):
-    name: str
-    traits: Traits
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def traits(self) -> Traits: ...
 
     def plan(self, scene: CompiledScene, s: RenderSettings) -> Plan: ...
 

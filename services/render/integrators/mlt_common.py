@@ -167,7 +167,7 @@ def run_bootstrap(ctx: SceneContext, s: Any, start: int, stop: int) -> Any:
         index = np.arange(b0, b1, dtype=np.int64)
         X = bootstrap_samples(s, index, D, M)
         if traits(s).multiplexed:
-            depth = _depth_of(s, index, M)
+            depth = 1 + index % M  # multiplexed: see _depth_of
             I_pick, I_all = mmlt.bootstrap_contribution(ctx, X, depth, M)
             I = I_pick if pbrt_starts(s) else I_all  # see mmlt.redraw_strategy
             I_all = np.where(depth == 1, 0.0, I_all)

@@ -98,7 +98,7 @@ def rect(
         type="rectangle",
         material=material,
         to_world=to_matrix4(m),
-        emission=None if emission is None else tuple(emission),  # type: ignore[arg-type]
+        emission=None if emission is None else tuple(emission),
     )
 
 

@@ -20,8 +20,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-SCENE_FORMAT = "mltfarm-scene"
-SCENE_VERSION = 1
+SCENE_FORMAT: Literal["mltfarm-scene"] = "mltfarm-scene"
+SCENE_VERSION: Literal[1] = 1
 
 # Limits that keep a hostile or mistaken scene from exhausting a worker.
 MAX_RESOLUTION = 8192

@@ -27,7 +27,9 @@ def rectangle() -> Mesh:
 
 def cube() -> Mesh:
     """[-1,1]^3 with outward faces, 4 vertices per face so normals stay flat."""
-    verts, faces, uvs = [], [], []
+    verts: list[list[float]] = []
+    faces: list[list[int]] = []
+    uvs: list[list[float]] = []
     for axis in range(3):
         for sign in (-1.0, 1.0):
             u_ax, v_ax = (axis + 1) % 3, (axis + 2) % 3
