@@ -10,8 +10,9 @@ Tables (markdown on stdout, and ``--out DIR/speed.md`` + ``speed.json``):
    scene, same resolution and max_depth, same machine, one after the other in this run.
 4. a 1M-triangle heightfield (PLY, loaded via a native scene file): load time, BVH build,
    a small render, and peak RSS (in a fresh subprocess).
-5. equal-time relMSE on door for pt, bdpt, pssmlt, mmlt at ``--budgets`` (default 60 240)
-   against a stored reference at the same resolution (see ``--eq-res``).
+5. equal-time relMSE on door for pt, bdpt, pssmlt, mmlt and Mitsuba 3's path
+   (``--eq-integrators``) at ``--budgets`` (default 60 240) against a stored reference at
+   the same resolution (see ``--eq-res``), with ratios to bdpt, pt and Mitsuba.
 """
 
 from __future__ import annotations
@@ -189,8 +190,11 @@ def _write_ply(write_ply: Any, path: Path, V: np.ndarray, F: np.ndarray) -> None
         trimesh.Trimesh(V, F, process=False).export(path)
 
 
-def equal_time_table(budgets: list[float], workers: int, res: tuple[int, int],
-                     refs: Path) -> list[dict]:  # fmt: skip
+def equal_time_table(budgets: list[float], workers: int, res: tuple[int, int], refs: Path,
+                     integrators: list[str]) -> list[dict]:  # fmt: skip
+    """relMSE on door at equal wall time; ``mitsuba`` is Mitsuba 3's llvm_ad_rgb ``path``
+    on the exported XML, its spp fit to the budget from a timed 16-spp render (its JIT
+    warm-up is not timed, as our pool's kernel warm-up is not)."""
     from . import metrics
     from .references import load_reference
 
@@ -201,20 +205,38 @@ def equal_time_table(budgets: list[float], workers: int, res: tuple[int, int],
     with Pool(workers, inline=False) as pool:
         pool.warm(scene, base)
         for b in budgets:
-            for integ in ("pt", "bdpt", "pssmlt", "mmlt"):
-                s = kernel.RenderSettings(integrator=integ, seed=1, width=res[0], height=res[1])
-                r = render_for_budget(pool, scene, s, b)
-                e = metrics.errors(r.image, ref.image, ref.floor, flip=False)
-                rows.append({"budget": b, "integrator": integ, "wall_s": r.wall_seconds,
-                             "work": r.work, "relmse": e["relmse"],
-                             "relmse_corrected": e["relmse_corrected"],
+            for integ in integrators:
+                if integ == "mitsuba":
+                    img, wall, work = _mitsuba_for_budget(res, b)
+                else:
+                    s = kernel.RenderSettings(integrator=integ, seed=1, width=res[0],
+                                              height=res[1])  # fmt: skip
+                    r = render_for_budget(pool, scene, s, b)
+                    img, wall, work = r.image, r.wall_seconds, r.work
+                e = metrics.errors(img, ref.image, ref.floor, flip=False)
+                rows.append({"budget": b, "integrator": integ, "wall_s": wall, "work": work,
+                             "relmse": e["relmse"], "relmse_corrected": e["relmse_corrected"],
                              "floor_share": e["floor_share"], "rmse": e["rmse"]})  # fmt: skip
                 print(f"  door {integ} {b:g}s: {rows[-1]}", file=sys.stderr, flush=True)
     by = {(r["budget"], r["integrator"]): r["relmse_corrected"] for r in rows}
     for row in rows:
-        row["vs_bdpt"] = row["relmse_corrected"] / by[(row["budget"], "bdpt")]
-        row["vs_pt"] = row["relmse_corrected"] / by[(row["budget"], "pt")]
+        for other in ("bdpt", "pt", "mitsuba"):
+            if (row["budget"], other) in by:
+                row[f"vs_{other}"] = row["relmse_corrected"] / by[(row["budget"], other)]
     return rows
+
+
+def _mitsuba_for_budget(res: tuple[int, int], seconds: float) -> tuple[np.ndarray, float, float]:
+    from .references import export_for_mitsuba, mitsuba_renders, mitsuba_variant
+
+    if mitsuba_variant() is None:
+        raise RuntimeError("Mitsuba 3 llvm_ad_rgb unavailable")
+    with tempfile.TemporaryDirectory() as tmp:
+        xml = export_for_mitsuba("door", Path(tmp), *res)
+        _, t16 = mitsuba_renders(xml, 16, [0])
+        spp = max(16, int(16 / max(t16, 1e-6) * seconds))
+        imgs, wall = mitsuba_renders(xml, spp, [1])
+    return imgs[0].astype(np.float32), wall, float(spp * res[0] * res[1])
 
 
 def md_table(rows: list[dict], title: str) -> str:
@@ -241,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int)
     p.add_argument("--budgets", type=float, nargs="+", default=[60.0, 240.0])
     p.add_argument("--eq-res", type=int, nargs=2, default=[144, 80], metavar=("W", "H"))
+    eq = ["pt", "bdpt", "pssmlt", "mmlt", "mlt", "mitsuba"]
+    p.add_argument("--eq-integrators", nargs="+", default=eq[:4] + ["mitsuba"], choices=eq)
     p.add_argument("--references", type=Path, default=DEFAULT_DIR)
     p.add_argument(
         "--only",
@@ -265,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
              ("equal", f"5. equal-time relMSE on door {a.eq_res[0]}x{a.eq_res[1]}, "
                        f"{nw_max} workers (issue 3)",
               lambda: equal_time_table(a.budgets, nw_max, tuple(a.eq_res),
-                                       a.references))]  # fmt: skip
+                                       a.references, a.eq_integrators))]  # fmt: skip
     for key, title, fn in steps:
         if key not in a.only:
             continue
