@@ -1,10 +1,11 @@
-"""Ray traversal: the only module that talks to embreex, and hit reconstruction.
+"""Ray traversal: the only module that queries embreex, and hit reconstruction.
 
-The Embree scene is built once from whole arrays (one triangle soup geometry) and
-queried in float32 batches. Hit points and normals are rebuilt in float64 from
-Embree's (primID, u, v) and the scene's own vertices (:func:`surface`), so only the
-traversal itself is float32. Because embreex's tnear is fixed at 0, every secondary
-ray origin is offset along the geometric normal (:func:`offset_origin`).
+The Embree scene is built once from whole arrays (one indexed triangle geometry,
+uploaded by :mod:`.embree_mesh`) and queried in float32 batches. Hit points and normals
+are rebuilt in float64 from Embree's (primID, u, v) and the scene's own vertices
+(:func:`surface`), so only the traversal itself is float32. Because embreex's tnear is
+fixed at 0, every secondary ray origin is offset along the geometric normal
+(:func:`offset_origin`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import embree_mesh
 from . import vecmath as vm
 from .jit import kernel, lane
 from .scene.compiled import CompiledScene
@@ -161,33 +163,63 @@ class Hit:
         return int(self.valid.shape[0])
 
 
-def _geometry(scene: CompiledScene) -> Geometry:
-    p = scene.vertices[scene.indices]  # (F, 3, 3)
-    ng = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    length = np.linalg.norm(ng, axis=1)
-    nv = scene.normals[scene.indices]
+@kernel
+def _fill_geometry(vertices, indices, normals, v0, e1, e2, ng, n0, dn1, dn2, area, degenerate):
+    """One pass over the triangles: everything :class:`Geometry` holds per triangle that
+    is computed from the indexed mesh (the same arithmetic as numpy's cross and norm)."""
+    for k in range(indices.shape[0]):
+        a, b, c = indices[k, 0], indices[k, 1], indices[k, 2]
+        p0 = vm.row(vertices, a)
+        d1, d2 = vm.sub(vm.row(vertices, b), p0), vm.sub(vm.row(vertices, c), p0)
+        cr = vm.cross(d1, d2)
+        length = vm.length(cr)
+        nn = vm.row(normals, a)
+        m1, m2 = vm.sub(vm.row(normals, b), nn), vm.sub(vm.row(normals, c), nn)
+        inv = max(length, 1e-300)
+        for j in range(3):
+            v0[k, j], e1[k, j], e2[k, j], ng[k, j] = p0[j], d1[j], d2[j], cr[j] / inv
+            n0[k, j], dn1[k, j], dn2[k, j] = nn[j], m1[j], m2[j]
+        area[k] = 0.5 * length
+        degenerate[k] = length <= 0.0
+
+
+def _geometry(scene: CompiledScene) -> tuple[Geometry, np.ndarray]:
+    """The lanes' per-triangle :class:`Geometry` and the (F,) triangle areas."""
+    nt = scene.n_triangles
+    f64 = [np.empty((nt, 3)) for _ in range(7)]
+    area, degenerate = np.empty(nt), np.empty(nt, bool)
     c = np.ascontiguousarray
-    return Geometry(
-        v0=c(p[:, 0]), e1=c(p[:, 1] - p[:, 0]), e2=c(p[:, 2] - p[:, 0]),
-        ng=c(ng / np.maximum(length, 1e-300)[:, None]),
-        n0=c(nv[:, 0]), dn1=c(nv[:, 1] - nv[:, 0]), dn2=c(nv[:, 2] - nv[:, 0]),
+    _fill_geometry(c(scene.vertices, dtype=np.float64), c(scene.indices, dtype=np.int32),
+                   c(scene.normals, dtype=np.float64), *f64, area, degenerate)  # fmt: skip
+    v0, e1, e2, ng, n0, dn1, dn2 = f64
+    geo = Geometry(
+        v0=v0, e1=e1, e2=e2, ng=ng, n0=n0, dn1=dn1, dn2=dn2,
         flat=c(scene.tri_flat, dtype=bool), material=c(scene.tri_material, dtype=np.int32),
-        light=c(scene.tri_light, dtype=np.int32), degenerate=length <= 0.0,
+        light=c(scene.tri_light, dtype=np.int32), degenerate=degenerate,
     )  # fmt: skip
+    return geo, area
 
 
 class Accel:
     """An Embree BVH over a compiled scene, its :class:`Geometry`, and ray counters."""
 
     def __init__(self, scene: CompiledScene) -> None:
-        from embreex import mesh_construction, rtcore_scene
-
         self.scene = scene
-        self.geo = _geometry(scene)
-        self._embree = rtcore_scene.EmbreeScene()
-        tris = scene.vertices[scene.indices].astype(np.float32)  # (F, 3, 3) soup
-        mesh_construction.TriangleMesh(self._embree, tris)
-        self.tri_area = 0.5 * np.linalg.norm(np.cross(self.geo.e1, self.geo.e2), axis=1)
+        self.geo, self.tri_area = _geometry(scene)
+        # One indexed float32 geometry: the same triangles, in the same order, as the
+        # float64 scene (primID = triangle id), with shared vertices, so Embree's robust
+        # (watertight) test sees no cracks between neighbours.
+        v32 = np.ascontiguousarray(scene.vertices, dtype=np.float32)
+        tris = np.ascontiguousarray(scene.indices, dtype=np.int32)
+        self._embree, handle = embree_mesh.new_scene()
+        if tris.shape[0] == 0:
+            pass
+        elif handle is not None:
+            embree_mesh.attach_triangles(handle, v32, tris)
+        else:  # an embreex whose layout we cannot verify: its own per-element copy
+            from embreex import mesh_construction
+
+            mesh_construction.TriangleMesh(self._embree, scene.vertices, tris)
         self.tri_ng = self.geo.ng
         self.tri_degenerate = self.geo.degenerate
         self.rays = 0

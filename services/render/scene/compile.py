@@ -67,8 +67,13 @@ def compile_scene(desc: SceneDescription, base_dir: Path | None = None) -> Compi
         if shape.emission is not None and max(shape.emission) > 0:
             light_id = len(area_lights)
             area_lights.append((si, np.array(shape.emission, dtype=np.float64)))
+        if nv + v.shape[0] >= 2**31:
+            raise SceneError("scene has too many vertices for 32-bit indices")
+        if f.size and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
+            raise SceneError(f"shapes[{si}]: triangle indices out of range for "
+                             f"{v.shape[0]} vertices")  # fmt: skip
         V.append(v)
-        F.append(f.astype(np.int64) + nv)
+        F.append(f.astype(np.int32, copy=False) + np.int32(nv))  # fits: checked just above
         N.append(n)
         UV.append(uv)
         nt = f.shape[0]
@@ -80,9 +85,6 @@ def compile_scene(desc: SceneDescription, base_dir: Path | None = None) -> Compi
         raise SceneError("scene has no shapes")
     vertices = np.vstack(V)
     indices = np.vstack(F)
-    if indices.max() >= 2**31:
-        raise SceneError("scene has too many vertices for 32-bit indices")
-    indices = indices.astype(np.int32)
     if not np.all(np.isfinite(vertices)):
         raise SceneError("scene vertices contain NaN or Inf after transformation")
     tri_light_arr = np.concatenate(tri_light)

@@ -2,9 +2,40 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
+
+from .. import vecmath as vm
+from ..jit import kernel
+
+
+@kernel
+def _accumulate_normals(v, f, n):
+    """Add each non-degenerate face's unit normal, weighted by its corner angle, into
+    its three vertices (n zeroed by the caller), then normalize every vertex."""
+    for k in range(f.shape[0]):
+        a, b, c = f[k, 0], f[k, 1], f[k, 2]
+        p = (vm.row(v, a), vm.row(v, b), vm.row(v, c))
+        fn = vm.cross(vm.sub(p[1], p[0]), vm.sub(p[2], p[0]))
+        fn_len = vm.length(fn)
+        if not (fn_len > 0.0):  # zero area (or NaN): no direction to contribute
+            continue
+        fn = (fn[0] / fn_len, fn[1] / fn_len, fn[2] / fn_len)
+        for i in range(3):
+            e1 = vm.sub(p[(i + 1) % 3], p[i])
+            e2 = vm.sub(p[(i + 2) % 3], p[i])
+            denom = vm.length(e1) * vm.length(e2)
+            cosang = min(max(vm.dot(e1, e2) / max(denom, 1e-300), -1.0), 1.0)
+            w = math.acos(cosang)
+            j = f[k, i]
+            for t in range(3):
+                n[j, t] += w * fn[t]
+    for j in range(n.shape[0]):
+        length = vm.length(vm.row(n, j))
+        for t in range(3):
+            n[j, t] = n[j, t] / length if length > 0.0 else 0.0
 
 
 def smooth_vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -13,21 +44,12 @@ def smooth_vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     v: (V, 3) float64, f: (F, 3) int. Returns (V, 3) float64, unit length
     (zero for vertices that no non-degenerate face touches).
     """
-    p = v[f]  # (F, 3, 3)
-    fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    fn_len = np.linalg.norm(fn, axis=1, keepdims=True)
-    fn = np.where(fn_len > 0, fn / np.maximum(fn_len, 1e-300), 0.0)
-    n = np.zeros_like(v)
-    for i in range(3):
-        e1 = p[:, (i + 1) % 3] - p[:, i]
-        e2 = p[:, (i + 2) % 3] - p[:, i]
-        denom = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
-        cosang = np.clip(np.einsum("ij,ij->i", e1, e2) / np.maximum(denom, 1e-300), -1, 1)
-        w = np.arccos(cosang)
-        for c in range(3):
-            n[:, c] += np.bincount(f[:, i], weights=w * fn[:, c], minlength=len(v))
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)
+    f = np.ascontiguousarray(f, dtype=np.int32)
+    if f.size and (int(f.min()) < 0 or int(f.max()) >= v.shape[0]):
+        raise ValueError(f"triangle indices out of range for {v.shape[0]} vertices")
+    n = np.zeros((v.shape[0], 3))
+    _accumulate_normals(np.ascontiguousarray(v, dtype=np.float64), f, n)
+    return n
 
 
 def load_mesh_file(

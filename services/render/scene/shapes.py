@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import vecmath as vm
+from ..jit import kernel
+
 Mesh = tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]
 
 
@@ -73,14 +76,33 @@ def sphere(n: int = 64) -> Mesh:
     return v, f, v.copy(), uv
 
 
+@kernel
+def _transform(m, inv, v, n, vw, nw):
+    """Points by the affine m (3x4 rows) and, if n has rows, normals by inv(a)^T,
+    renormalized. Written out (no BLAS): OpenBLAS's matmul kernels use FMA on some
+    CPUs and not on others, which would move vertices by an ulp from machine to machine."""
+    for i in range(v.shape[0]):
+        x, y, z = v[i, 0], v[i, 1], v[i, 2]
+        for r in range(3):
+            vw[i, r] = m[r, 0] * x + m[r, 1] * y + m[r, 2] * z + m[r, 3]
+    for i in range(n.shape[0]):
+        x, y, z = n[i, 0], n[i, 1], n[i, 2]
+        c = (x * inv[0, 0] + y * inv[1, 0] + z * inv[2, 0],
+             x * inv[0, 1] + y * inv[1, 1] + z * inv[2, 1],
+             x * inv[0, 2] + y * inv[1, 2] + z * inv[2, 2])  # fmt: skip
+        length = max(vm.length(c), 1e-300)
+        for r in range(3):
+            nw[i, r] = c[r] / length
+
+
 def transform_mesh(
     m4: np.ndarray, v: np.ndarray, n: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Apply a 4x4 affine to points and (inverse-transpose) to normals."""
-    a, t = m4[:3, :3], m4[:3, 3]
-    vw = v @ a.T + t
-    if n is None:
-        return vw, None
-    nw = n @ np.linalg.inv(a)  # == (inv(a).T @ n.T).T
-    nw /= np.maximum(np.linalg.norm(nw, axis=1, keepdims=True), 1e-300)
-    return vw, nw
+    """Apply a 4x4 affine to points and (inverse-transpose) to normals (renormalized)."""
+    m = np.ascontiguousarray(m4[:3, :4], dtype=np.float64)
+    inv = np.zeros((3, 3)) if n is None else np.ascontiguousarray(np.linalg.inv(m[:, :3]))
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    n_in = np.zeros((0, 3)) if n is None else np.ascontiguousarray(n, dtype=np.float64)
+    vw, nw = np.empty_like(v), np.empty_like(n_in)
+    _transform(m, inv, v, n_in, vw, nw)
+    return vw, None if n is None else nw
