@@ -19,12 +19,25 @@ segments divided by the same J:
 
 * traced from the eye end b:   p_omega(b) * prod(lobe probabilities);
 * traced from the light end a: p_omega(a) * prod(lobe probabilities) * E cos_b / cos_a,
-  with E = (n_b / n_a)^2 = prod of the radiance scalings and cos the geometric
-  cosines of the segment's end edges (etendue: J(a->b) = E cos_b / cos_a J(b->a)).
+  with cos the geometric cosines of the segment's end edges and E = prod(e_i) the
+  product of the vertices' etendue factors (J(a->b) = E cos_b / cos_a J(b->a)).
+
+**Etendue factors.** n^2 cos_g dA d omega (geometric cosine) is what a specular
+vertex conserves in physical optics, which gives e_i = (n_eye / n_light)^2 = 1/eta^2,
+the radiance scaling. Our specular vertices refract and reflect about the
+interpolated *shading* normal ns, and then the directional Jacobian at the vertex is
+n^2 cos_s d omega (shading cosines) while the beam's cross-section still goes by ng:
+e_i = (1/eta^2) / R_i with R_i = |wo.ng| |wi.ns| / (|wo.ns| |wi.ng|) (wo toward the
+eye, wi toward the light): Veach's adjoint BSDF correction for shading normals
+(thesis 5.3), the factor BDPT's light subpaths carry in importance mode
+(subpath.shading_correction). Without R a chain through a smooth-shaded sphere was
+weighted by the wrong density whenever it was traced from the light (issue 16:
+mlt's caustics 28-43 % dark).
 
 If a is a delta light the segment is divided by J(a->b) instead (it can only be
-traced from a), which uses importance-mode coefficients (f~ / E), no factor, and no
-cosine at b (J(a->b) = d omega_a / dA_b holds it).
+traced from a): importance-mode coefficients c_i / e_i (Fresnel times R_i: the flux a
+beam keeps), no density factor, and instead of the cosine at b the ratio of its
+shading to geometric cosine (J(a->b) = d omega_a / dA_b holds cos_g).
 Ratios f(y) T(y->x) / (f(x) T(x->y)) are unchanged as long as every new specular
 segment is traced, never connected, which all mutations here guarantee.
 
@@ -138,11 +151,20 @@ class Measure:
     spec: np.ndarray  # (n, K) bool specular interior vertices
     refl: np.ndarray  # (n, K) bool: specular vertex reflects (else transmits)
     lobe: np.ndarray  # (n, K) lobe probability at specular vertices (1 elsewhere)
-    scale: np.ndarray  # (n, K) radiance scaling 1/eta_it^2 at specular vertices
+    scale: np.ndarray  # (n, K) etendue factor e_i = (1/eta_it^2) / R_i at specular vertices
 
     @property
     def lum(self) -> np.ndarray:
         return self.F @ LUMINANCE
+
+
+def _shading_factor(ns, ng, wo, wi) -> np.ndarray:
+    """R = |wo.ng| |wi.ns| / (|wo.ns| |wi.ng|) (wo toward the eye, wi toward the
+    light; 0 where a direction lies in the surface): BDPT's importance-mode shading
+    correction at this vertex, the same expression as subpath.shading_correction."""
+    num = np.abs(dot(wo, ng)) * np.abs(dot(wi, ns))
+    den = np.abs(dot(wo, ns)) * np.abs(dot(wi, ng))
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
 
 
 def _bsdf_pdf(ctx, mid, ns, wo, wi) -> np.ndarray:
@@ -181,9 +203,12 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
         bs = bsdfs.sample(mt, P.mid[idx, i], to_local(ns, wo), u1, np.zeros((idx.size, 2)),
                           RADIANCE)  # fmt: skip
         good = bs.valid & (bs.transmission != same)
+        R = _shading_factor(ns, P.ng[idx, i], wo, wi)
+        good &= R > 0  # a direction in the surface: a null set, f = 0 there
         lobe[idx, i] = np.where(good, bs.pdf, 0.0)
         coef[idx, i] = np.where(good[:, None], bs.weight * bs.pdf[:, None], 0.0)
-        scale[idx, i] = np.where(good, 1.0 / np.maximum(bs.eta, 1e-300) ** 2, 1.0)
+        e = 1.0 / (np.maximum(bs.eta, 1e-300) ** 2 * np.where(R > 0, R, 1.0))
+        scale[idx, i] = np.where(good, e, 1.0)
         refl[idx, i] = same
     # ---- f~ -------------------------------------------------------------------------
     F = np.ones((n, 3))
@@ -215,7 +240,9 @@ def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
                 ns = P.ns[idx, i]
                 frame = Frame(ns)
                 f = bsdfs.eval(mt, P.mid[idx, i], frame.to_local(wo), frame.to_local(wi), RADIANCE)
-                cos_in = np.where(dl_end[idx], 1.0, np.abs(dot(ns, wi)))
+                cos_s = np.abs(dot(ns, wi))
+                cos_g = np.abs(dot(P.ng[idx, i], wi))
+                cos_in = np.where(dl_end[idx], cos_s / np.where(cos_g > 0, cos_g, np.inf), cos_s)
                 F[idx] *= f * cos_in[:, None]
         if np.any(is_cam):
             idx = rows[is_cam]

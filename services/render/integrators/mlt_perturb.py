@@ -15,7 +15,8 @@ in the reduced units of :mod:`mlt_path`:
   J(cam -> z) = |cos_z| / d^2 when z is seen directly, 1 through a specular chain
   (z may be the emitter itself: E S* L on an area light, which has no x_{m-1} to join);
 * caustic (direction at x_c -> z): J(c -> z) when direct, else E cos_z / cos_c
-  (1 when x_c is a point/spot light).
+  (1 when x_c is a point/spot light), E the product of the chain's etendue factors
+  (Measure.scale: 1/eta^2 over the shading-normal factor R, see mlt_path).
 """
 
 from __future__ import annotations
