@@ -319,6 +319,23 @@ def agreement(test: np.ndarray, ref: np.ndarray) -> Agreement:
     return Agreement(m, blocks, rel(float(m.mean_a.item()), float(m.mean_b.item())))
 
 
+def pixel_blocks(imgs: np.ndarray, block: int) -> np.ndarray:
+    """(..., H, W, 3) -> (..., H/block, W/block, 3) means over block x block pixels
+    (the Mitsuba references' blocks, tests/reference/README.md)."""
+    *lead, H, W, C = imgs.shape
+    x = imgs.reshape(*lead, H // block, block, W // block, block, C)
+    return x.mean(axis=(-4, -2))
+
+
+def reference_agreement(test: np.ndarray, ref) -> Agreement:
+    """Compare independent runs test (K, H, W, 3) with a Mitsuba reference
+    (reference_tools.Reference: its passes' image means and block means), both sides'
+    errors measured from their own spread."""
+    m = welch(luminance_mean(test)[:, None], (ref.pass_means @ LUMINANCE)[:, None])
+    blocks = welch(pixel_blocks(test, ref.block), ref.pass_blocks)
+    return Agreement(m, blocks, rel(float(m.mean_a.item()), float(m.mean_b.item())))
+
+
 def assert_sidak(ag: Agreement, alpha: float = 0.01) -> None:
     """Every cell (image mean + 8x8x3 blocks) passes at a Sidak-corrected level."""
     level = sidak(alpha, 1 + ag.blocks.p.size)
