@@ -21,7 +21,6 @@ import time
 sys.path.insert(0, os.getcwd())
 
 import numpy as np  # noqa: E402
-
 from mltfarm.services.render import bsdfs  # noqa: E402
 from mltfarm.services.render.scene.compiled import (  # noqa: E402
     BECKMANN,

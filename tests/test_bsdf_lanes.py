@@ -9,8 +9,6 @@ masks something the lanes do not (or the compiled code is not deterministic).
 from __future__ import annotations
 
 import numpy as np
-from test_bsdfs import random_dirs, table
-
 from mltfarm.services.render import bsdfs
 from mltfarm.services.render.scene.compiled import (
     BECKMANN,
@@ -20,6 +18,7 @@ from mltfarm.services.render.scene.compiled import (
     GGX,
     ROUGHCONDUCTOR,
 )
+from test_bsdfs import random_dirs, table
 
 ROWS = [
     dict(kind=DIFFUSE),

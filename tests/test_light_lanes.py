@@ -18,8 +18,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from test_lights import FAN, affine, make_scene, rot_x, rot_y, sampler
-
 from mltfarm.services.render import light_lanes as ll
 from mltfarm.services.render.integrators import connect, mlt_mutations, mlt_path
 from mltfarm.services.render.lights import LightSampler
@@ -29,6 +27,7 @@ from mltfarm.services.render.scene.compiled import (
     LIGHT_POINT,
     LIGHT_SPOT,
 )
+from test_lights import FAN, affine, make_scene, rot_x, rot_y, sampler
 
 KINDS = (LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT, LIGHT_CONSTANT)
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import mlt_helpers as mh
 import numpy as np
 import pytest
-
 from mltfarm.services.render import kernel
 from mltfarm.services.render.integrators import bdpt, mlt_common
 from mltfarm.services.render.integrators import path as pt_module
