@@ -186,12 +186,12 @@ def _fill_geometry(vertices, indices, normals, v0, e1, e2, ng, n0, dn1, dn2, are
 def _geometry(scene: CompiledScene) -> tuple[Geometry, np.ndarray]:
     """The lanes' per-triangle :class:`Geometry` and the (F,) triangle areas."""
     nt = scene.n_triangles
-    f64 = [np.empty((nt, 3)) for _ in range(7)]
+    v0, e1, e2, ng, n0, dn1, dn2 = (np.empty((nt, 3)) for _ in range(7))
     area, degenerate = np.empty(nt), np.empty(nt, bool)
     c = np.ascontiguousarray
     _fill_geometry(c(scene.vertices, dtype=np.float64), c(scene.indices, dtype=np.int32),
-                   c(scene.normals, dtype=np.float64), *f64, area, degenerate)  # fmt: skip
-    v0, e1, e2, ng, n0, dn1, dn2 = f64
+                   c(scene.normals, dtype=np.float64), v0, e1, e2, ng, n0, dn1, dn2, area,
+                   degenerate)  # fmt: skip
     geo = Geometry(
         v0=v0, e1=e1, e2=e2, ng=ng, n0=n0, dn1=dn1, dn2=dn2,
         flat=c(scene.tri_flat, dtype=bool), material=c(scene.tri_material, dtype=np.int32),

@@ -151,7 +151,7 @@ class CompiledScene:
         for arr in self._hashed_arrays():
             a = np.ascontiguousarray(arr)
             h.update(str(a.dtype).encode() + str(a.shape).encode())
-            h.update(memoryview(a))  # the array's bytes, without a copy
+            h.update(a.data)  # the array's bytes, without a copy
         return h.hexdigest()[:32]
 
     def _hashed_arrays(self) -> list[np.ndarray]:
