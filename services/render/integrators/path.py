@@ -15,6 +15,7 @@ key and the sample's index, not on the batch it is traced in.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from enum import IntEnum
 from typing import NamedTuple
 
@@ -97,6 +98,14 @@ def _shadows(n: int) -> Shadows:
     f3 = np.float32
     return Shadows(np.zeros(n, np.int64), np.zeros((n, 3), f3), np.zeros((n, 3), f3),
                    np.zeros(n, f3), np.zeros((n, 3)))  # fmt: skip
+
+
+@lru_cache(maxsize=2)
+def _buffers(n: int) -> tuple[Paths, Paths, Shadows]:
+    """The loop state's buffers for batches of n paths, reused from batch to batch (fresh
+    pages cost more than the kernels that fill them; every kernel writes a row before it
+    reads it, so nothing leaks from one batch into the next)."""
+    return _paths(n), _paths(n), _shadows(n)
 
 
 @lane
@@ -241,7 +250,7 @@ def trace_paths(ctx: SceneContext, s0: int, n: int, key: np.uint64, max_depth: i
     accel, lights = ctx.accel, ctx.lights
     dims = sample_dims(max_depth)
     L = np.zeros((n, 3))
-    P, Q, S = _paths(n), _paths(n), _shadows(n)
+    P, Q, S = _buffers(n)
     counts = np.zeros(3, np.int64)
     camera_rays(ctx.camera.data, key, dims, s0, ctx.camera.n_pixels, P)
     k, vertices = n, 0
