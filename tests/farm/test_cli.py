@@ -95,10 +95,72 @@ def test_convert(tmp_path):
     assert out.read_text().lstrip().startswith("<")
 
 
-def test_bench_hook_is_lazy(tmp_path):
-    r = mltfarm("bench", "--help", timeout=60)
-    if r.returncode != 0:
-        assert "benchmarks" in r.stderr or "bench" in r.stderr
+# What a command that renders nothing must not load: numba (seconds of import and JIT),
+# the renderer and Embree. Laziness is what keeps `mltfarm --help`, the API and the
+# scheduler quick to start and free of the render stack's native libraries.
+HEAVY = ("numba", "llvmlite", "embreex", "mltfarm.services.render")
+
+_LOADED = """
+import json, sys
+from mltfarm.cli import main
+try:
+    main(json.loads(sys.argv[1]))
+except SystemExit:
+    pass
+if len(sys.argv) > 3:  # the API process: build the app and answer a health probe
+    from fastapi.testclient import TestClient
+    from mltfarm.api.main import create_app
+    from mltfarm.services.queue.memory import MemoryBackend
+    from mltfarm.services.settings import FarmSettings
+    fs = FarmSettings(storage_dir=sys.argv[2], api_token="t")
+    with TestClient(create_app(fs, MemoryBackend())) as c:
+        print("health", c.get("/healthz").status_code, file=sys.stderr)
+heavy = tuple(json.loads(sys.argv[-1]))
+print(json.dumps(sorted(m for m in sys.modules if m.split(".")[0] in heavy
+                        or m.startswith(heavy[-1]))))
+"""
+
+
+def _heavy_modules(argv: list[str], api_dir=None) -> tuple[list[str], str]:
+    """The HEAVY modules a fresh interpreter holds after `mltfarm <argv>` (and, with
+    api_dir, after building the API app and answering /healthz)."""
+    import json
+
+    api = [str(api_dir)] if api_dir else []
+    args = [sys.executable, "-c", _LOADED, json.dumps(argv), *api, json.dumps(HEAVY)]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1]), r.stdout + r.stderr
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--help"],
+        ["render", "--help"],
+        ["submit", "--help"],
+        ["farm", "up", "--help"],
+        ["bench", "--help"],
+        ["worker", "--help"],
+    ],
+)
+def test_commands_that_render_nothing_do_not_load_the_renderer(argv):
+    loaded, err = _heavy_modules(argv)
+    assert "usage" in err.lower(), err  # the command ran and printed its help
+    assert loaded == [], f"mltfarm {' '.join(argv)} imported {loaded}"
+
+
+def test_the_api_process_does_not_load_the_renderer(tmp_path):
+    loaded, err = _heavy_modules(["--help"], api_dir=tmp_path)
+    assert "health 200" in err, err
+    assert loaded == [], f"the API app imported {loaded}"
+
+
+def test_the_laziness_probe_sees_the_renderer_when_it_is_loaded(tmp_path):
+    """The probe above can fail: `mltfarm convert` loads the scene compiler (the
+    renderer package), and the probe must report it."""
+    loaded, _ = _heavy_modules(["convert", "cornell", str(tmp_path / "c.xml")])
+    assert any(m.startswith("mltfarm.services.render") for m in loaded), loaded
 
 
 @pytest.mark.redis

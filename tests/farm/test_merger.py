@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+import hashlib
 
 import numpy as np
 import pytest
@@ -152,12 +152,17 @@ def test_preview_is_written_while_rendering(farm):
     _pump(m, b)
     j = b.get_job(job.id)
     assert j.preview_png and st.exists(j.preview_png)
-    assert np.isfinite(len(st.read_bytes(j.preview_png)))
-    time.sleep(0)
+    # The fake kernel's PNG is a digest of the image it was given: the preview must be
+    # the image of exactly the unit folded so far (unit 0, normalized by one unit).
+    img, _ = fk.assemble(scene, s, fk.run_unit(scene, s, 0, None), None, 1)
+    assert st.read_bytes(j.preview_png) == b"\x89PNG fake " + hashlib.sha256(img.tobytes()).digest()
+    assert b.get_job(job.id).state == JobState.RENDERING  # a preview, not the result
 
 
 def test_fold_equals_the_kernels_merge_films_bitwise(tmp_path):
-    k = pytest.importorskip("mltfarm.services.render.kernel")
+    # Our own kernel: a broken import must fail this test, not skip it.
+    from mltfarm.services.render import kernel as k
+
     fs = FarmSettings(storage_dir=tmp_path, kernel_module="mltfarm.services.render.kernel")
     m = Merger(MemoryBackend(), fs, k)
     rng = np.random.default_rng(0)
