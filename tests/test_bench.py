@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -58,13 +59,26 @@ def test_slope_flags() -> None:
     assert flags == {"good": "ok", "biased": "SHALLOW"}
 
 
-def test_false_color_and_flip() -> None:
+def test_false_color() -> None:
     ref = np.full((4, 4, 3), 0.5, np.float32)
     fc = metrics.false_color(ref * 1.5, ref)
     assert fc.shape == (4, 4, 3) and fc.dtype == np.uint8
-    if metrics.flip_available():
-        assert metrics.hdr_flip(ref, ref) == pytest.approx(0.0, abs=1e-6)
-        assert metrics.hdr_flip(ref * 3, ref) > 0.01
+    assert (fc[..., 0] > fc[..., 2]).all()  # too bright reads warm
+    assert not np.array_equal(metrics.false_color(ref / 1.5, ref), fc)
+
+
+def test_hdr_flip() -> None:
+    """FLIP (a dev extra) is 0 for equal images and grows with the error. Without it
+    the benchmark leaves the FLIP column out, so a local run skips; under CI=true,
+    where .ci/run installs the dev extra, a missing FLIP is a failure."""
+    if not metrics.flip_available():
+        if os.environ.get("CI") == "true":
+            pytest.fail("flip-evaluator is not installed under CI=true (the dev extra has it)")
+        pytest.skip("flip-evaluator is not installed (pip install -e '.[dev]')")
+    ref = np.full((4, 4, 3), 0.5, np.float32)
+    assert metrics.hdr_flip(ref, ref) == pytest.approx(0.0, abs=1e-6)
+    small, large = metrics.hdr_flip(ref * 1.2, ref), metrics.hdr_flip(ref * 3, ref)
+    assert 0.0 < small < large and large > 0.01, (small, large)
 
 
 def test_compare_parts_detects_a_bias() -> None:

@@ -181,7 +181,7 @@ def test_mmlt_gaussian_small_steps_converge_to_pt():
 
 
 def test_mmlt_kelemen_weights_converge_to_pt():
-    check_mlt("cornell", "mmlt", SMALL, k=4, mlt_kw=dict(MLT, options={"kelemen_weights": True}))
+    check_mlt("cornell", "mmlt", SMALL, mlt_kw=dict(MLT, options={"kelemen_weights": True}))
 
 
 @pytest.mark.parametrize("integrator", ["mmlt", "mlt"])
@@ -226,7 +226,7 @@ def test_separate_direct_keeps_each_part_whole_when_units_are_dropped():
 
 
 def test_mmlt_pbrt_chain_starts_converge_to_pt():
-    check_mlt("cornell", "mmlt", SMALL, k=4, mlt_kw=dict(MLT, options={"chain_starts": "pbrt"}))
+    check_mlt("cornell", "mmlt", SMALL, mlt_kw=dict(MLT, options={"chain_starts": "pbrt"}))
 
 
 @pytest.mark.slow

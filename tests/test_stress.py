@@ -17,10 +17,12 @@ import pytest
 from mltfarm.services.bench.metrics import relmse
 from mltfarm.services.render import kernel
 from mltfarm.services.render.integrators.pss import propose, stream_keys
+from mltfarm.services.render.job import UnsupportedError
 from mltfarm.services.render.sampling import AliasTable
 from mltfarm.services.render.scene.compile import SceneError, compile_scene
 from mltfarm.services.render.scene.loader import read_scene
 from mltfarm.services.render.scene.model import SceneDescription
+from scipy import stats
 
 pytestmark = pytest.mark.stress
 ci = pytest.mark.ci
@@ -48,6 +50,19 @@ def assert_finite(img: np.ndarray, counts: dict[str, float], what: str) -> None:
 def mean_and_se(imgs: list[np.ndarray]) -> tuple[float, float]:
     m = np.array([float(np.mean(i)) for i in imgs])
     return float(m.mean()), float(m.std(ddof=1) / math.sqrt(m.size))
+
+
+K_SEEDS = 8  # runs per side of a Welch comparison (dof >= 7)
+
+
+def t4(se_a: float, se_b: float, k: int = K_SEEDS) -> float:
+    """|t| a Student-t exceeds as rarely as a normal exceeds 4 sigma, at the
+    Welch-Satterthwaite dof of two k-run means with standard errors se_a, se_b
+    (|t| < 4 at dof 7 would fail 1 comparison in 200, not 1 in 16 000)."""
+    num = (se_a**2 + se_b**2) ** 2
+    den = (se_a**4 + se_b**4) / (k - 1)
+    df = min(2 * k - 2, max(k - 1, num / den)) if den > 0 else 2 * k - 2
+    return float(stats.t.isf(stats.norm.sf(4.0), df))
 
 
 def scaled_cornell(k: float) -> SceneDescription:
@@ -160,14 +175,17 @@ def test_degenerate_triangles_and_coincident_faces(integ: str) -> None:
     spp = 16 if integ == "pt" else 4
     base = compile_scene(_floor_scene([]))
     bad = compile_scene(_floor_scene(DEGENERATE))
-    a = [render(base, integ, spp, seed=s)[0] for s in range(4)]
-    runs = [render(bad, integ, spp, seed=s) for s in range(4)]
+    a = [render(base, integ, spp, seed=s)[0] for s in range(K_SEEDS)]
+    runs = [render(bad, integ, spp, seed=s) for s in range(K_SEEDS)]
     for img, counts in runs:
         assert_finite(img, counts, f"{integ} degenerate")
     ma, sa = mean_and_se(a)
     mb, sb = mean_and_se([i for i, _ in runs])
+    print(f"{integ}: degenerate {mb:.5g} +- {sb:.2g}, clean {ma:.5g} +- {sa:.2g}")
     assert ma > 0
-    assert abs(mb - ma) <= 5 * math.hypot(sa, sb) + 0.01 * ma, (ma, sa, mb, sb)
+    # no fixed slack: the measured error only (the same seeds see the same paths, but a
+    # coincident face may change which triangle a ray hits, so the runs differ)
+    assert abs(mb - ma) <= t4(sa, sb) * math.hypot(sa, sb), (ma, sa, mb, sb)
 
 
 @ci
@@ -179,10 +197,13 @@ def test_zero_area_emitter_is_a_clear_error() -> None:
 
 
 # -- grazing rays ----------------------------------------------------------------------
+# BDPT once rendered the constant sky black (escaped camera rays got 0, the plane ~0.007
+# instead of 0.5); it now refuses environment lights. Strict, with raises=: the day bdpt
+# renders them, this XPASSes and fails, and the mark must go; any other error fails now.
 BDPT_ENV_BUG = pytest.mark.xfail(
-    reason="BDPT ignores the constant emitter: escaped camera rays get 0 (PT: 1) and a "
-    "diffuse plane under a constant sky comes out ~0.007 instead of 0.5 (reported)",
-    strict=False,
+    reason="bdpt refuses constant environment lights (UnsupportedError: render with pt)",
+    raises=UnsupportedError,
+    strict=True,
 )
 
 
@@ -242,15 +263,21 @@ def test_light_inside_glass_shell(integ: str) -> None:
     spp = 128 if integ == "pt" else 32
     bare = compile_scene(_shell_scene(False))
     shell = compile_scene(_shell_scene(True))
-    b = [render(bare, integ, spp // 4, seed=s)[0] for s in range(3)]
-    runs = [render(shell, integ, spp, seed=s) for s in range(4)]
+    # the bare emitter is 5x (pt) / 2x (bdpt) less noisy per run: a quarter of the samples
+    b = [render(bare, integ, spp // 4, seed=s)[0] for s in range(K_SEEDS)]
+    runs = [render(shell, integ, spp, seed=s) for s in range(K_SEEDS)]
     for img, counts in runs:
         assert_finite(img, counts, f"{integ} glass shell")
     mb, sb = mean_and_se(b)
     ms, ss = mean_and_se([i for i, _ in runs])
     ratio, se = ms / mb, ms / mb * math.hypot(ss / ms, sb / mb)
-    print(f"{integ}: floor through glass / bare = {ratio:.4f} +- {se:.4f} (expect ~0.96)")
-    assert 0.955 - 5 * se - 0.01 < ratio < 0.962 + 5 * se + 0.01
+    lim = t4(ss / ms, sb / mb) * se
+    print(f"{integ}: floor through glass / bare = {ratio:.4f} +- {se:.4f} "
+          f"(expect 0.955-0.960; limit +- {lim:.4f})")  # fmt: skip
+    # The band is the docstring's: 1 - F for F between 0.04 (normal) and 0.045; the
+    # concentric ball magnifies the emitter n times and divides its radiance by n^2, so
+    # nothing else changes the floor's irradiance. Only the measured error widens it.
+    assert 0.955 - lim < ratio < 0.960 + lim
 
 
 # -- primary sample space: 1e8 mutations stay in [0, 1) ----------------------------------
