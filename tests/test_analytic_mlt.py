@@ -10,7 +10,7 @@ every other MLT test compares with our own PT or BDPT.
   its pixel means by quadrature (test_analytic.analytic_image); b is their mean
   luminance. mlt is run with separate_direct off, so its chains carry these paths.
 
-Each integrator is run with K = 8 seeds. Checked, against the exact value, at the
+Each integrator is run with K = 8 seeds (the plane: 16). Checked, against the exact value, at the
 Student-t quantile with the tail of a 4-sigma normal deviation (K - 1 dof, sigma
 measured over the seeds): b; the image mean per channel; the 8 x 8 block means per
 channel (furnace: 192 cells; plane: the blocks wholly on the lit rectangle). Run with
@@ -27,6 +27,7 @@ from test_analytic import ALBEDO, CAM_INSIDE, LE, H, W, analytic_image, plane_sc
 
 K = 8
 SEEDS = range(1701, 1701 + K)
+PLANE_SEEDS = range(1801, 1801 + 2 * K)
 FURNACE_DEPTH = 3
 # pssmlt evaluates every strategy per mutation (about 4x mmlt's cost): fewer mutations
 FURNACE_MLT = {
@@ -120,7 +121,10 @@ def test_furnace_b_and_image_are_analytic(integrator):
 # -- a diffuse plane under a point light -----------------------------------------------------
 def plane(integrator: str) -> dict:
     ref, full, _ = analytic_image("point", 32)
-    imgs, bs = mlt_runs(plane_scene("point"), integrator, **PLANE_MLT[integrator])
+    # 16 seeds: at 8 (dof 7, |t| < 8.47, image mean se 0.3 %) a 2 % film scale gave z = 6.1
+    # and passed (tests/test_power.py); at 16 the limit is 5.4 and the se 0.2 %
+    imgs, bs = mlt_runs(plane_scene("point"), integrator, seeds=PLANE_SEEDS,
+                        **PLANE_MLT[integrator])  # fmt: skip
     # blocks wholly on the lit rectangle (edge blocks hold a covered fraction whose
     # quadrature error, not the renderer, would dominate)
     gh, gw = H // mh.GRID, W // mh.GRID
