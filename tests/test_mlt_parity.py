@@ -63,24 +63,9 @@ def run_injected(monkeypatch, kind: str):
 
 
 # Found by this test: mlt's ratio_of requires my.lum > 0, and NaN > 0 is False, so a NaN
-# proposal is filed as a failed mutation ({kind}_failed), never counted in "nonfinite"
-# (mlt.py's docstring says it is). Nothing reaches the film either way; only the count
-# is wrong. +Inf passes "> 0" and is counted.
-NAN_UNCOUNTED = pytest.mark.xfail(
-    raises=AssertionError,
-    strict=True,
-    reason="mlt counts a NaN proposal as a failed mutation, not in counts['nonfinite']",
-)
-
-
-@pytest.mark.parametrize(
-    "kind",
-    [
-        "inf",
-        pytest.param("nan", marks=NAN_UNCOUNTED),
-        pytest.param("mixed", marks=NAN_UNCOUNTED),
-    ],  # fmt: skip
-)
+# proposal was filed as a failed mutation and never counted in "nonfinite"; run_chains
+# now counts non-finite measures before ratio_of can hide them.
+@pytest.mark.parametrize("kind", ["inf", "nan", "mixed"])
 def test_mlt_injected_nonfinite_proposals_are_counted_and_rejected(monkeypatch, kind):
     res, img, meta, inj, clean = run_injected(monkeypatch, kind)
     c = res.counts

@@ -252,7 +252,8 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             ratio = np.where(ok, ratio * (py[lanes, kind] / px[lanes, kind]), ratio)
         I_x = mx.lum
         I_y = np.where(ok, my.lum, 0.0)
-        bad = ~np.isfinite(I_y) | ~np.isfinite(ratio)
+        # a NaN measure fails ratio_of (NaN > 0 is False): count it from the measure itself
+        bad = ~np.isfinite(my.lum) | ~np.isfinite(ratio)
         counts["nonfinite"] += float(np.count_nonzero(bad))
         I_y = np.where(bad, 0.0, I_y)
         ratio = np.where(bad, 0.0, ratio)
