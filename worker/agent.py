@@ -178,7 +178,7 @@ class WorkerAgent:
                 except Exception:
                     log.exception("slot %d: task %s/%s crashed the slot", i, r.job_id, r.tid)
                     ex.kill()
-                    self._retry(self.backend.release, r, what="release")
+                    self._hand_back(r)
                 finally:
                     self.current[i] = None
         finally:
@@ -208,10 +208,30 @@ class WorkerAgent:
             req.update(op="unit", unit=t.index, norm=job.norm or None)
         return req
 
+    def _fenced(self, t: ClaimedTask, call: str, out: Outcome | None) -> None:
+        """What the farm answered a call about attempt ``t``, when it is not "go on"."""
+        if out in (Outcome.STALE, Outcome.LOST):
+            # another attempt owns the task (this host was cut off past its lease): the
+            # server has fenced this attempt off; whatever it produced is dropped
+            self.stats["stale"] += 1
+            log.info("%s/%s attempt %d is fenced (%s answered %s); dropping it",
+                     t.job_id, t.tid, t.attempt, call, out)  # fmt: skip
+        elif out is None:
+            log.error("%s/%s attempt %d: %s never got through", t.job_id, t.tid, t.attempt, call)
+        else:
+            log.info("%s/%s attempt %d: %s answered %s", t.job_id, t.tid, t.attempt, call, out)
+
+    def _hand_back(self, t: ClaimedTask) -> None:
+        out = self._retry(self.backend.release, t, what="release")
+        if out != Outcome.OK:
+            self._fenced(t, "release", out)
+
     def _run_task(self, ex: Executor, t: ClaimedTask) -> None:
-        req = self._request(t)
+        # the store may be unreachable right now (a cut link): wait for it rather than
+        # crash the slot; if this takes past the lease, the heartbeat below is answered LOST
+        req = self._retry(self._request, t, what="read the job")
         if req is None:
-            self._retry(self.backend.release, t, what="release")
+            self._hand_back(t)
             return
         log.info("running %s/%s attempt %d", t.job_id, t.tid, t.attempt)
         ex.submit(req)
@@ -223,14 +243,16 @@ class WorkerAgent:
             except EOFError as e:
                 ex.close()
                 self.stats["tasks_failed"] += 1
-                self._retry(self.backend.fail, t, f"executor crashed: {e}", what="fail")
+                out = self._retry(self.backend.fail, t, f"executor crashed: {e}", what="fail")
+                if out not in (Outcome.RETRY, Outcome.JOB_FAILED):
+                    self._fenced(t, "fail", out)
                 return
             if msg is not None:
                 break
             if self._hard.is_set():
                 ex.kill()
                 self.stats["handed_back"] += 1
-                self._retry(self.backend.release, t, what="release")
+                self._hand_back(t)
                 return
             if time.monotonic() >= next_hb:
                 next_hb = time.monotonic() + hb_every
@@ -240,10 +262,10 @@ class WorkerAgent:
                     log.warning("lease renewal failed: %s", e)
                     continue
                 if st in (Outcome.LOST, Outcome.CANCEL):
-                    log.info("%s/%s: %s; stopping it", t.job_id, t.tid, st)
                     ex.kill()
+                    self._fenced(t, "heartbeat", st)
                     if st == Outcome.CANCEL:
-                        self._retry(self.backend.release, t, what="release")
+                        self._hand_back(t)
                     return
         if msg.get("ok"):
             out = self._retry(
@@ -258,11 +280,13 @@ class WorkerAgent:
             if out in (Outcome.OK, Outcome.DUPLICATE):
                 self.stats["tasks_done"] += 1
             else:
-                self.stats["stale"] += 1
+                self._fenced(t, "complete", out)
                 self.storage.delete(req["out"])
         else:
             self.stats["tasks_failed"] += 1
             log.warning("%s/%s failed: %s", t.job_id, t.tid, msg.get("error"))
-            self._retry(
+            out = self._retry(
                 self.backend.fail, t, msg.get("error", "error"), bool(msg.get("fatal")), what="fail"
             )
+            if out not in (Outcome.RETRY, Outcome.JOB_FAILED):
+                self._fenced(t, "fail", out)

@@ -307,6 +307,14 @@ class MemoryBackend:
             return job, task, _NOT_RUNNING
         return job, task, None
 
+    def _fenced(self, worker: str, report: bool = True) -> None:
+        """The worker was told its attempt is superseded (see prelude.lua's ``fenced``)."""
+        w = self.workers.get(worker)
+        if w is not None:
+            w["fenced"] = w.get("fenced", 0) + 1
+        if report:
+            self._count("stale_rejected")
+
     def _end_attempt(self, job: Job, tid: str, task: dict) -> bool:
         """The end of a running attempt; False if the job is over (the task is dropped)."""
         self.running.get(job.id, set()).discard(tid)
@@ -320,6 +328,8 @@ class MemoryBackend:
         with self._lock:
             job, task, why = self._fence(t)
             if why is not None or job is None or task is None:
+                if task is not None:
+                    self._fenced(t.worker, report=False)
                 return Outcome.LOST
             if job.state in TERMINAL:
                 return Outcome.CANCEL
@@ -330,9 +340,12 @@ class MemoryBackend:
         with self._lock:
             job, task, why = self._fence(t)
             if why == Outcome.STALE:
-                self._count("stale_rejected")
+                self._fenced(t.worker)
             if why == _NOT_RUNNING and task is not None and task["state"] == "done":
-                return Outcome.DUPLICATE if task["result"] == result else Outcome.STALE
+                if task["result"] == result:
+                    return Outcome.DUPLICATE
+                self._fenced(t.worker)
+                return Outcome.STALE
             if why is not None or job is None or task is None:
                 return Outcome.STALE if why == Outcome.STALE else Outcome.CANCELED
             if not self._end_attempt(job, t.tid, task):
@@ -367,7 +380,10 @@ class MemoryBackend:
         with self._lock:
             job, task, why = self._fence(t)
             if why is not None or job is None or task is None:
-                return Outcome.CANCELED if why == Outcome.CANCELED else Outcome.STALE
+                if why == Outcome.CANCELED:
+                    return Outcome.CANCELED
+                self._fenced(t.worker)
+                return Outcome.STALE
             if not self._end_attempt(job, t.tid, task):
                 return Outcome.CANCELED
             wf = self.wfail.setdefault(t.job_id, {})
@@ -385,7 +401,10 @@ class MemoryBackend:
         with self._lock:
             job, task, why = self._fence(t)
             if why is not None or job is None or task is None:
-                return Outcome.CANCELED if why == Outcome.CANCELED else Outcome.STALE
+                if why == Outcome.CANCELED:
+                    return Outcome.CANCELED
+                self._fenced(t.worker)
+                return Outcome.STALE
             if not self._end_attempt(job, t.tid, task):
                 return Outcome.CANCELED
             self._push(job, t.tid)

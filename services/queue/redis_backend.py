@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import time
 from typing import Any
 
@@ -28,6 +29,7 @@ from . import lua
 from .base import ClaimedTask, Outcome, QueueConfig, component_key, seconds_bucket
 
 _ACTIVE_STATES = ("bootstrapping", "rendering")
+log = logging.getLogger("mltfarm.queue")
 
 
 def connect(url: str, cluster: bool | None = None, decode: bool = True) -> Any:
@@ -96,10 +98,22 @@ class RedisBackend:
                     raise
         self._groups_ready = True
 
-    def _job(self, name: str, job_id: str, args: list[Any]) -> dict[str, Any]:
-        """Run a job script; apply its effects; return its reply."""
+    def _job(
+        self, name: str, job_id: str, args: list[Any], keep_reply: bool = False
+    ) -> dict[str, Any]:
+        """Run a job script; apply its effects; return its reply.
+
+        ``keep_reply``: the reply matters more than the effects (a claim: the script has
+        taken the task, and a caller that saw an error would claim again, leaving this
+        attempt to run out its lease unrun). Effects that cannot be written then are
+        dropped (the scheduler's tick repairs the index; a counter or wake-up is lost)."""
         out = json.loads(self._script(name)(keys=self.k.job_keys(job_id), args=args))
-        self._apply(job_id, out.get("fx") or {})
+        try:
+            self._apply(job_id, out.get("fx") or {})
+        except (redis.ConnectionError, redis.TimeoutError) as e:
+            if not keep_reply:
+                raise
+            log.warning("%s %s: its effects were not written (%s)", name, job_id, e)
         return out
 
     def _apply(self, job_id: str, fx: dict[str, Any]) -> None:
@@ -286,7 +300,7 @@ class RedisBackend:
         while True:
             ids = self.r.zrange(self.k.ready, start, start + 99)
             for job_id in ids:
-                out = self._job("claim", job_id, args)
+                out = self._job("claim", job_id, args, keep_reply=True)
                 if out["r"] == "OK":
                     return ClaimedTask(job_id, out["tid"], int(out["attempt"]), consumer, worker)
             if len(ids) < 100:
@@ -297,7 +311,7 @@ class RedisBackend:
         self.r.xread({self.k.doorbell: token or "0-0"}, count=1, block=max(1, int(timeout * 1e3)))
 
     def heartbeat(self, t: ClaimedTask) -> Outcome:
-        args = [t.tid, t.attempt, self.config.lease_ms]
+        args = [t.tid, t.attempt, self.config.lease_ms, t.worker]
         return Outcome(self._job("heartbeat", t.job_id, args)["r"])
 
     def complete(self, t, result, counts, seconds, extra=None) -> Outcome:
@@ -315,7 +329,7 @@ class RedisBackend:
         return Outcome(self._job("fail", t.job_id, args)["r"])
 
     def release(self, t: ClaimedTask) -> Outcome:
-        return Outcome(self._job("release", t.job_id, [t.tid, t.attempt])["r"])
+        return Outcome(self._job("release", t.job_id, [t.tid, t.attempt, t.worker])["r"])
 
     def expire_worker(self, wid: str, job_ids: list[str]) -> int:
         """End the leases a dead worker process (id ``wid``) held in these jobs now."""
@@ -457,7 +471,7 @@ def _fmt(v: Any) -> str:
 
 def _worker_record(f: dict[str, str]) -> dict[str, Any]:
     out: dict[str, Any] = dict(f)
-    for k in ("tasks_done", "tasks_failed", "procs", "pid"):
+    for k in ("tasks_done", "tasks_failed", "fenced", "procs", "pid"):
         if k in out:
             out[k] = int(float(out[k]))
     if "last_heartbeat" in out:

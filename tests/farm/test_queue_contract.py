@@ -49,6 +49,36 @@ def test_claim_complete_in_order_and_exactly_once(make_backend):
     assert b.task_info(j.id, "u1")["result"] == "r/u1"
 
 
+def test_every_answer_that_fences_a_stale_attempt_is_counted_against_its_worker(make_backend):
+    """A cut-off host learns that its attempt is superseded from whichever call gets through
+    first; the server counts each such answer on the worker's record (``fenced``) and the
+    late reports (complete, fail, release) farm-wide (``stale_rejected``)."""
+    b = make_backend(QueueConfig(lease_ms=300))
+    j = _job(b, n_units=1)
+    for w in ("A", "B"):
+        b.worker_heartbeat({"id": w, "host": "h", "procs": 1, "state": "busy", "current": []})
+    t1 = _claim(b, "A")
+    time.sleep(0.45)
+    t2 = _claim(b, "B")
+    assert t2 is not None and t2.attempt == t1.attempt + 1
+
+    def counts():
+        return (b.worker_record("A").get("fenced", 0), b.worker_record("B").get("fenced", 0),
+                b.metrics()["counters"].get("stale_rejected", 0))  # fmt: skip
+
+    assert counts() == (0, 0, 0)
+    assert b.heartbeat(t1) == Outcome.LOST
+    assert counts() == (1, 0, 0)  # a heartbeat is not a report: only the worker's count
+    assert b.complete(t1, "late", {}, 1.0) == Outcome.STALE
+    assert b.fail(t1, "late error") == Outcome.STALE
+    assert b.release(t1) == Outcome.STALE
+    assert counts() == (4, 0, 3)
+    assert b.heartbeat(t2) == Outcome.OK and b.complete(t2, "good", {}, 1.0) == Outcome.OK
+    assert b.complete(t2, "good", {}, 1.0) == Outcome.DUPLICATE  # a retried call: not fenced
+    assert counts() == (4, 0, 3)
+    assert b.task_info(j.id, "u0")["result"] == "good"
+
+
 def test_enqueue_is_idempotent(make_backend):
     b = make_backend()
     j = _job(b, n_units=2)

@@ -69,6 +69,11 @@ def _stale(farm: HostFarm) -> float:
     return farm.inside(lambda r: float(r.hget("{mltfarm}:metrics", "stale_rejected") or 0))
 
 
+def _fenced(farm: HostFarm, wid: str) -> int:
+    """How many of ``wid``'s calls the server answered LOST or STALE (its worker record)."""
+    return int(farm.backend(lambda b: (b.worker_record(wid) or {}).get("fenced", 0)))
+
+
 def _late_complete(farm: HostFarm, host: str, jid: str, tid: str, attempt: int) -> str:
     """From ``host``: write a (wrong) result for the old attempt and complete it."""
 
@@ -132,13 +137,16 @@ def test_a_cut_host_is_redelivered_and_its_late_result_fenced(farm, tmp_path_fac
     assert cut["worker"] == "w2"
     farm.topo.heal(w1)  # w1 still holds its stale attempt
     done = _assert_bitwise_once(farm, jid, JOB, tmp_path_factory)
-    # Its next heartbeat is answered LOST (it stops the attempt), or, had the unit finished
-    # and its write got through first, its complete is answered STALE. Either way, fenced:
-    farm.wait(lambda: "LOST; stopping it" in (farm.tmp / "w1.log").read_text()
-              or _stale(farm) > 0, 120, "w1 to learn that its attempt is stale")  # fmt: skip
+    # Whatever w1 was doing with that attempt when its link came back (renewing its lease,
+    # completing it, failing it or handing it back), the server answers LOST or STALE and
+    # counts it against w1, and w1 drops the attempt:
+    fenced = f"{jid}/{cut['tid']} attempt {cut['attempt']} is fenced"
+    farm.wait(lambda: fenced in (farm.tmp / "w1.log").read_text() and _fenced(farm, "w1") > 0,
+              120, "w1 to learn that its attempt is stale")  # fmt: skip
     # and a late result from that host, for that attempt, as a worker sends it:
+    stale0 = _stale(farm)
     late = _late_complete(farm, w1, jid, cut["tid"], cut["attempt"])
-    assert late == "STALE"
+    assert late == "STALE" and _stale(farm) == stale0 + 1
     after = farm.job(jid)
     assert farm.exr(jid) == reference(tmp_path_factory, FAKE, "tiny", _settings(JOB))
     assert after["progress"] == done["progress"] and after["merge"] == done["merge"]

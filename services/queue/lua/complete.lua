@@ -5,10 +5,11 @@
 local tid, attempt, result = ARGV[1], tonumber(ARGV[2]), ARGV[3]
 local secs, worker, bucket, nc = ARGV[4], ARGV[5], ARGV[6], tonumber(ARGV[7])
 local jst, t, why = fence(tid, attempt)
-if why == 'STALE' then metric('stale_rejected'); return reply('STALE') end
+if why == 'STALE' then fenced(worker, true); return reply('STALE') end
 if why == 'NOT_RUNNING' then
   if t.state == 'done' then
     if t.result == result then return reply('DUPLICATE') end
+    fenced(worker, true)
     return reply('STALE')
   end
   return reply('CANCELED')

@@ -100,6 +100,14 @@ local function fence(tid, attempt)
   return jst, t, nil
 end
 
+-- The server told `worker` that its attempt is superseded (a late heartbeat, result,
+-- failure or hand-back): counted per worker, so an operator (and the multi-host test) can
+-- see that a cut-off host learned it; `report` also counts it farm-wide.
+local function fenced(worker, report)
+  if worker and worker ~= '' then fx.w[worker] = {fenced = 1} end
+  if report then metric('stale_rejected') end
+end
+
 -- The end of a running attempt: its lease goes; in a finished job the task is dropped.
 local function end_attempt(tid, t, jst)
   redis.call('ZREM', KL, tid)
