@@ -201,7 +201,7 @@ def _logging(level: str) -> None:
 
 
 def _default_out(scene: str) -> Path:
-    from mltfarm.services.local import scene_label
+    from mltfarm.local import scene_label
 
     return Path("out") / f"{scene_label(scene)}.exr"
 
@@ -244,7 +244,7 @@ class _Bar:
 
 # -- commands ----------------------------------------------------------------------------------
 def cmd_render(args: argparse.Namespace) -> int:
-    from mltfarm.services.local import render_local, summary_line
+    from mltfarm.local import render_local, summary_line
 
     params = _params(args)
     if args.workers is not None and args.workers < 1:

@@ -144,8 +144,9 @@ def reference(tmp_path_factory, kernel: str, scene: str, settings: dict) -> byte
     import json
 
     from mltfarm.services.jobs import RenderParams
-    from mltfarm.services.local import render_local
     from mltfarm.services.settings import FarmSettings
+
+    from mltfarm.local import render_local
 
     key = json.dumps([kernel, scene, settings], sort_keys=True)
     if key not in _REF:

@@ -6,8 +6,9 @@ import os
 
 import pytest
 from mltfarm.services.jobs import RenderParams
-from mltfarm.services.local import render_local
 from mltfarm.services.settings import FarmSettings
+
+from mltfarm.local import render_local
 
 FAKE = "tests.farm.fake_kernel"
 

@@ -14,13 +14,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .jobs import Job, JobState, RenderParams, check_limits, make_job
-from .merger import Merger
-from .queue.base import QueueConfig
-from .queue.memory import MemoryBackend
-from .scheduler import Scheduler
-from .settings import FarmSettings, load_kernel
-from .storage import Storage
+from mltfarm.services.jobs import Job, JobState, RenderParams, check_limits, make_job
+from mltfarm.services.merger import Merger
+from mltfarm.services.queue.base import QueueConfig
+from mltfarm.services.queue.memory import MemoryBackend
+from mltfarm.services.scheduler import Scheduler
+from mltfarm.services.settings import FarmSettings, load_kernel
+from mltfarm.services.storage import Storage
 
 
 @dataclass
@@ -72,7 +72,7 @@ def render_local(
     fs = fs.model_copy(update={"storage_dir": tmp, "preview_interval_seconds": 1e9})
     backend = MemoryBackend(QueueConfig.from_settings(fs))
     stop = threading.Event()
-    from mltfarm.worker.agent import WorkerAgent  # local farm = same worker code, in-process
+    from mltfarm.worker.agent import WorkerAgent  # the local farm runs the same worker code
 
     agent = WorkerAgent(backend, fs, procs=workers or os.cpu_count() or 1, worker_id="local")
     threads: list[threading.Thread] = []

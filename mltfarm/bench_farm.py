@@ -1,10 +1,10 @@
 """Farm benchmarks (loopback only, bounded): overhead, scaling, merge load, API load.
 
-    python -m mltfarm.services.bench_farm all          # everything, prints JSON at the end
-    python -m mltfarm.services.bench_farm merge --results 2000 [--store redis] [--films pt]
-    python -m mltfarm.services.bench_farm api --clients 100 --seconds 30
-    python -m mltfarm.services.bench_farm overhead --spp 96 --width 400 --height 250
-    python -m mltfarm.services.bench_farm scaling --spp 48 --width 400 --height 250
+    python -m mltfarm.bench_farm all          # everything, prints JSON at the end
+    python -m mltfarm.bench_farm merge --results 2000 [--store redis] [--films pt]
+    python -m mltfarm.bench_farm api --clients 100 --seconds 30
+    python -m mltfarm.bench_farm overhead --spp 96 --width 400 --height 250
+    python -m mltfarm.bench_farm scaling --spp 48 --width 400 --height 250
 
 Each benchmark starts its own private redis-server on a free loopback port and its own
 processes, and removes its temporary files at the end.
@@ -138,8 +138,8 @@ def _farm_render(a, workers: list[int]) -> float:
 
 
 def bench_overhead(a) -> dict:
+    from mltfarm.local import render_local
     from mltfarm.services.jobs import RenderParams
-    from mltfarm.services.local import render_local
 
     tmp = Path(tempfile.mkdtemp(prefix="mltfarm-bench-"))
     try:
@@ -174,6 +174,7 @@ def _films(a, w: int, h: int) -> list:
     """8 unit films: random floats (the worst case for compression), or real ones (``--films
     pt``: units of a cornell pt render at this resolution, 8 spp)."""
     import numpy as np
+
     from mltfarm.services.render import kernel
 
     if a.films == "random":
@@ -227,6 +228,7 @@ def bench_merge(a) -> dict:
     """Unit results into the result store as fast as the merger takes them, in windows of 32
     out of order (as parallel workers finish), through one merger process."""
     import numpy as np
+
     from mltfarm.services.jobs import JobState, RenderParams, make_job
     from mltfarm.services.queue.base import ClaimedTask, QueueConfig
     from mltfarm.services.queue.redis_backend import RedisBackend
