@@ -14,44 +14,18 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+# The kernel's own settings and plan types, so the farm parses and plans job settings
+# exactly as with the real kernel (a copy here had drifted: chains defaulted to 256).
+from mltfarm.services.render.kernel import Plan, RenderSettings  # noqa: F401 (kernel API)
+
 
 class NoLightError(RuntimeError):
     pass
-
-
-@dataclass(frozen=True)
-class RenderSettings:
-    integrator: str = "pt"
-    spp: int = 16
-    mpp: float = 16.0
-    chains: int = 256
-    bootstrap: int = 100_000
-    p_large: float = 0.3
-    seed: int = 0
-    max_depth: int | None = None
-    width: int | None = None
-    height: int | None = None
-    time_budget: float | None = None
-    options: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @staticmethod
-    def from_dict(d) -> RenderSettings:
-        return RenderSettings(**d)
-
-
-@dataclass
-class Plan:
-    bootstrap_ranges: list[tuple[int, int]]
-    n_units: int
-    unit_cost: list[float]
 
 
 def _blob(obj) -> bytes:

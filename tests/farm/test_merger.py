@@ -184,3 +184,13 @@ def test_merge_counts_see_a_unit_folded_twice_and_one_missing():
         "merge_lost": 1,
         "merge_duplicates": 3,
     }
+
+
+def test_the_fake_kernel_uses_the_kernels_settings_and_plan_types():
+    """The farm parses job settings with the kernel's RenderSettings; a copy in the fake
+    kernel had drifted from it (its chains default was 256, the kernel's is per integrator)."""
+    from mltfarm.services.render import kernel
+
+    assert fk.RenderSettings is kernel.RenderSettings and fk.Plan is kernel.Plan
+    s = fk.RenderSettings.from_dict({"integrator": "pssmlt", "mpp": 8, "seed": 3})
+    assert s.chains == kernel.default_chains("pssmlt")
