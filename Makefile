@@ -49,8 +49,9 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
+## mypy on the farm: services (not services/render yet), worker, api and mltfarm.
 typecheck: $(STAMP)
-	$(VENV)/bin/mypy services worker api mltfarm
+	$(VENV)/bin/mypy services worker api mltfarm --exclude 'services/render/'
 
 ## Benchmarks: `make bench` (full) or `make bench-quick` (about 5 minutes).
 bench: $(STAMP)

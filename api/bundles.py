@@ -122,10 +122,10 @@ def extract_bundle(archive: Path, dest: Path, max_total: int, max_members: int) 
                 if not m.isfile():
                     raise BundleError(f"link or special file in bundle: {m.name!r}")
                 budget.declare(m.size)
-                src = tf.extractfile(m)
-                if src is None:
+                member = tf.extractfile(m)
+                if member is None:
                     raise BundleError(f"unreadable bundle member: {m.name!r}")
-                _copy(src, _target(dest, rel), budget)
+                _copy(member, _target(dest, rel), budget)
                 names.append(rel.as_posix())
     except tarfile.TarError as e:
         raise BundleError(f"not a zip or tar bundle ({e})") from e

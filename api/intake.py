@@ -88,8 +88,8 @@ class Intake:
         except ValidationError as e:
             raise InputError(422, f"invalid scene: {validation_message(e)}") from e
         except Exception as e:  # SceneError, OSError (missing mesh), ValueError, parse errors
-            root = str(self.storage.root or self.storage.source_root())
-            msg = " ".join(str(e).replace(root, "").split()) or type(e).__name__
+            folder = str(self.storage.root or self.storage.source_root())  # not shown to clients
+            msg = " ".join(str(e).replace(folder, "").split()) or type(e).__name__
             raise InputError(422, f"invalid scene: {msg[:1000]}") from e
 
     def submit(self, params: JobSettings, source: dict[str, Any]) -> tuple[Any, dict]:

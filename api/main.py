@@ -14,7 +14,7 @@ from mltfarm.services.queue import backend_for
 from mltfarm.services.queue.base import TRANSIENT
 from mltfarm.services.settings import FarmSettings
 from mltfarm.services.storage import Storage
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import mltfarm
 
@@ -51,7 +51,7 @@ class BodyLimit:
                     return await resp(scope, receive, send)
         seen = 0
 
-        async def limited() -> dict:
+        async def limited() -> Message:
             nonlocal seen
             msg = await receive()
             if msg["type"] == "http.request":

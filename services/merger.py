@@ -271,7 +271,9 @@ class Merger:
     def _imageio(self):
         mod = getattr(self.kernel, "_farm_imageio", None)  # test kernels bring their own
         if mod is None:
-            from mltfarm.services.render import imageio as mod
+            from mltfarm.services.render import imageio
+
+            mod = imageio
         return mod
 
     def finalize(self, job_id: str) -> bool:
@@ -299,7 +301,7 @@ class Merger:
         img, meta = self.kernel.assemble(js.scene, js.settings, total, js.norm, len(done))
         meta = dict(meta or {})  # deterministic only: the EXR is bitwise reproducible
         io = self._imageio()
-        out = {}
+        out: dict[str, Any] = {}
         for ext, write in (
             ("exr", lambda p: io.write_exr(p, img, meta)),
             ("png", lambda p: io.write_png(p, img)),

@@ -96,7 +96,7 @@ class Scheduler:
         ban = self.settings.ban_after_failures
         if live and all(fails.get(w, 0) >= ban for w in live):
             info = [self.backend.task_info(job.id, f"u{i}") for i in range(min(job.n_units, 64))]
-            errs = [t.get("error") for t in info if t.get("error")]
+            errs = [t["error"] for t in info if t.get("error")]
             self.backend.fail_job(
                 job.id,
                 f"every live worker failed on this job {ban}+ times; last error: "

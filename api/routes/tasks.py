@@ -58,7 +58,7 @@ def task_public(tid: str, rec: dict[str, str]) -> TaskPublic:
     claimed = _num(rec, "claimed_at")
     return TaskPublic(
         id=tid,
-        kind=KINDS[tid[0]],  # type: ignore[arg-type]
+        kind=KINDS[tid[0]],
         index=int(tid[1:]),
         state=state,
         worker=rec.get("worker") or None,

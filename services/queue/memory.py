@@ -62,7 +62,8 @@ class MemoryBackend:
         self._ring()
 
     def _purge(self, job: Job, kind: str, keep_one: bool) -> int:
-        n, kept, keep = 0, not keep_one, deque()
+        n, kept = 0, not keep_one
+        keep: deque[tuple[str, int]] = deque()
         for tid, entry in self.queues.get(job.id, ()):
             t = self.tasks.get((job.id, tid))
             if not t or t["state"] != "queued" or t["entry"] != entry:
@@ -271,8 +272,8 @@ class MemoryBackend:
         q = self.queues.get(job.id, deque())
         while q:
             tid, entry = q.popleft()
-            t = self.tasks.get((job.id, tid))
-            if t and t["state"] == "queued" and t["entry"] == entry:
+            rec = self.tasks.get((job.id, tid))
+            if rec and rec["state"] == "queued" and rec["entry"] == entry:
                 job.queued -= 1
                 return self._take(job, tid, worker, consumer)
         return None
