@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 PYTHON ?= python3
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test test-slow test-stress test-ci-extra test-netns test-netns-ci lint format typecheck bench bench-quick clean
+.PHONY: venv demo test test-slow test-stress test-ci-extra test-netns test-netns-ci test-fuzz lint format typecheck bench bench-quick clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -40,6 +40,11 @@ test-netns: $(STAMP)
 
 test-netns-ci: $(STAMP)
 	$(VENV)/bin/pytest -q -m "netns and ci" tests/netns
+
+## A long schemathesis run against a real API (the default suite runs a bounded one);
+## MLTFARM_FUZZ_LONG_EXAMPLES sets the examples per operation (300).
+test-fuzz: $(STAMP)
+	$(VENV)/bin/pytest -q -m fuzz tests/farm/test_fuzz_api.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
