@@ -12,7 +12,8 @@ COUNTERS = {
     "tasks_done": "Tasks whose result was accepted",
     "tasks_failed": "Task attempts that failed",
     "leases_expired": "Leases that expired (worker lost) and were handed out again",
-    "stale_rejected": "Late results of a superseded attempt, rejected by fencing",
+    "stale_rejected": "Late reports (result, failure, hand-back) of a superseded attempt, "
+    "rejected by fencing",
     "merged_results": "Unit results added by the merger",
     "merge_seconds": "Seconds the merger spent adding results",
 }

@@ -252,6 +252,11 @@ class WorkerPublic(BaseModel):
     last_heartbeat: float | None
     tasks_done: int
     tasks_failed: int
+    fenced: int = Field(
+        0,
+        description="calls about an attempt superseded by another (the host was cut off "
+        "past its lease) that the farm answered LOST or STALE",
+    )
 
 
 class ComponentPublic(BaseModel):

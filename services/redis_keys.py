@@ -55,7 +55,7 @@ Farm-wide (slot of ``{ns}``)
       trimmed or replayed event loses nothing and counts nothing twice.
   ``{ns}:worker:<wid>`` (hash, EXPIRE 1 day)   ``id``, ``host``, ``pid``, ``procs``,
       ``state`` (idle, busy, draining, stopped), ``started_at``, ``last_heartbeat``,
-      ``current`` (JSON list of held tasks), ``tasks_done``, ``tasks_failed``.
+      ``current`` (JSON list of held tasks), ``tasks_done``, ``tasks_failed``, ``fenced``.
   ``{ns}:workers`` (sorted set)   worker id -> last heartbeat (unix seconds).
   ``{ns}:components`` (hash)   ``<supervisor>/<name>`` -> JSON status of a farm component:
       what ``farm up``'s supervisor publishes (running, restarting, crash-looping; restarts,
@@ -65,7 +65,9 @@ Farm-wide (slot of ``{ns}``)
       over when it expires.
   ``{ns}:metrics`` (hash)   farm-wide counters: ``tasks_done``, ``tasks_failed``,
       ``leases_expired``, ``stale_rejected``, ``merged_results``, ``merge_seconds``,
-      ``task_seconds_sum``, ``task_seconds_count``, ``task_seconds_le:<bound>``.
+      ``task_seconds_sum``, ``task_seconds_count``, ``task_seconds_le:<bound>``
+      (``stale_rejected``: complete, fail or release calls of a superseded attempt; the
+      worker's own record counts those and LOST heartbeats as ``fenced``).
   ``ns:scene:{<hash>}`` (hash)   a compiled scene in the Redis result store, by content hash.
 """
 

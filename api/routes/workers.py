@@ -49,6 +49,7 @@ def worker_list(backend, fs) -> list[WorkerPublic]:
                 last_heartbeat=float(hb) if hb is not None else None,
                 tasks_done=int(w.get("tasks_done", 0)),
                 tasks_failed=int(w.get("tasks_failed", 0)),
+                fenced=int(w.get("fenced", 0)),
             )
         )
     return out
