@@ -1,0 +1,64 @@
+"""A worker whose attempt was superseded while it was cut off learns it from whichever call
+gets through first, and says so: a heartbeat answered LOST, a result or a failure answered
+STALE. (The multi-host test cuts a real link; these drive each path on purpose.)"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import pytest
+from mltfarm.services.queue.base import ClaimedTask, Outcome, QueueConfig
+from mltfarm.services.queue.memory import MemoryBackend
+from mltfarm.services.settings import FarmSettings
+from mltfarm.worker.agent import WorkerAgent
+
+from .test_queue_contract import _job
+
+
+class Finished:
+    """An executor whose unit ended (``msg``), or is still running (``None``)."""
+
+    def __init__(self, msg):
+        self.msg, self.killed = msg, False
+
+    def submit(self, req):
+        pass
+
+    def poll(self, timeout):
+        if self.msg is None:
+            time.sleep(timeout)
+        return self.msg
+
+    def kill(self):
+        self.killed = True
+
+
+OK = {"ok": True, "counts": {"samples": 1.0}, "seconds": 0.1, "extra": {}}
+ERR = {"ok": False, "fatal": False, "error": "ConnectionError: the link was cut"}
+
+
+@pytest.mark.parametrize("msg,call,answer", [(None, "heartbeat", "LOST"),
+                                             (OK, "complete", "STALE"),
+                                             (ERR, "fail", "STALE")])  # fmt: skip
+def test_a_superseded_attempt_is_dropped_and_said_so(tmp_path, caplog, msg, call, answer):
+    b = MemoryBackend(QueueConfig(lease_ms=200))
+    j = _job(b, n_units=1)
+    fs = FarmSettings(
+        storage_dir=tmp_path, lease_seconds=0.3, kernel_module="tests.farm.fake_kernel"
+    )
+    agent = WorkerAgent(b, fs, procs=1, worker_id="A")
+    agent._heartbeat_once()
+    t1 = b.claim("A", "A/0")
+    assert isinstance(t1, ClaimedTask)
+    time.sleep(0.3)  # A was cut off past its lease: B is handed the task
+    t2 = b.claim("B", "B/0")
+    assert isinstance(t2, ClaimedTask) and t2.attempt == t1.attempt + 1
+    ex = Finished(msg)
+    with caplog.at_level(logging.INFO, logger="mltfarm.worker"):
+        agent._run_task(ex, t1)  # type: ignore[arg-type]
+    said = f"{j.id}/u0 attempt {t1.attempt} is fenced ({call} answered {answer})"
+    assert said in caplog.text
+    assert agent.stats["stale"] == 1 and b.worker_record("A")["fenced"] == 1
+    assert ex.killed == (msg is None)  # a running attempt is stopped at once
+    assert b.complete(t2, "good", {}, 1.0) == Outcome.OK  # B's attempt was never disturbed
