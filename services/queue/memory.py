@@ -62,7 +62,8 @@ class MemoryBackend:
         self._ring()
 
     def _purge(self, job: Job, kind: str, keep_one: bool) -> int:
-        n, kept, keep = 0, not keep_one, deque()
+        n, kept = 0, not keep_one
+        keep: deque[tuple[str, int]] = deque()
         for tid, entry in self.queues.get(job.id, ()):
             t = self.tasks.get((job.id, tid))
             if not t or t["state"] != "queued" or t["entry"] != entry:
@@ -271,8 +272,8 @@ class MemoryBackend:
         q = self.queues.get(job.id, deque())
         while q:
             tid, entry = q.popleft()
-            t = self.tasks.get((job.id, tid))
-            if t and t["state"] == "queued" and t["entry"] == entry:
+            rec = self.tasks.get((job.id, tid))
+            if rec and rec["state"] == "queued" and rec["entry"] == entry:
                 job.queued -= 1
                 return self._take(job, tid, worker, consumer)
         return None
@@ -307,6 +308,14 @@ class MemoryBackend:
             return job, task, _NOT_RUNNING
         return job, task, None
 
+    def _fenced(self, worker: str, report: bool = True) -> None:
+        """The worker was told its attempt is superseded (see prelude.lua's ``fenced``)."""
+        w = self.workers.get(worker)
+        if w is not None:
+            w["fenced"] = w.get("fenced", 0) + 1
+        if report:
+            self._count("stale_rejected")
+
     def _end_attempt(self, job: Job, tid: str, task: dict) -> bool:
         """The end of a running attempt; False if the job is over (the task is dropped)."""
         self.running.get(job.id, set()).discard(tid)
@@ -320,6 +329,8 @@ class MemoryBackend:
         with self._lock:
             job, task, why = self._fence(t)
             if why is not None or job is None or task is None:
+                if task is not None:
+                    self._fenced(t.worker, report=False)
                 return Outcome.LOST
             if job.state in TERMINAL:
                 return Outcome.CANCEL
@@ -330,9 +341,12 @@ class MemoryBackend:
         with self._lock:
             job, task, why = self._fence(t)
             if why == Outcome.STALE:
-                self._count("stale_rejected")
+                self._fenced(t.worker)
             if why == _NOT_RUNNING and task is not None and task["state"] == "done":
-                return Outcome.DUPLICATE if task["result"] == result else Outcome.STALE
+                if task["result"] == result:
+                    return Outcome.DUPLICATE
+                self._fenced(t.worker)
+                return Outcome.STALE
             if why is not None or job is None or task is None:
                 return Outcome.STALE if why == Outcome.STALE else Outcome.CANCELED
             if not self._end_attempt(job, t.tid, task):
@@ -367,7 +381,10 @@ class MemoryBackend:
         with self._lock:
             job, task, why = self._fence(t)
             if why is not None or job is None or task is None:
-                return Outcome.CANCELED if why == Outcome.CANCELED else Outcome.STALE
+                if why == Outcome.CANCELED:
+                    return Outcome.CANCELED
+                self._fenced(t.worker)
+                return Outcome.STALE
             if not self._end_attempt(job, t.tid, task):
                 return Outcome.CANCELED
             wf = self.wfail.setdefault(t.job_id, {})
@@ -385,7 +402,10 @@ class MemoryBackend:
         with self._lock:
             job, task, why = self._fence(t)
             if why is not None or job is None or task is None:
-                return Outcome.CANCELED if why == Outcome.CANCELED else Outcome.STALE
+                if why == Outcome.CANCELED:
+                    return Outcome.CANCELED
+                self._fenced(t.worker)
+                return Outcome.STALE
             if not self._end_attempt(job, t.tid, task):
                 return Outcome.CANCELED
             self._push(job, t.tid)
