@@ -56,7 +56,7 @@ format: $(STAMP)
 
 ## mypy on the farm: services (not services/render yet), worker, api and mltfarm.
 typecheck: $(STAMP)
-	$(VENV)/bin/mypy services worker api mltfarm --exclude 'services/render/'
+	$(VENV)/bin/mypy services worker api mltfarm
 
 ## Benchmarks: `make bench` (full) or `make bench-quick` (about 5 minutes).
 bench: $(STAMP)
