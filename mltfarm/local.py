@@ -14,7 +14,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mltfarm.services.jobs import Job, JobState, RenderParams, check_limits, make_job
+from mltfarm.services.jobs import (
+    MLT_INTEGRATORS,
+    Job,
+    JobState,
+    RenderParams,
+    check_limits,
+    make_job,
+)
 from mltfarm.services.merger import Merger
 from mltfarm.services.queue.base import QueueConfig
 from mltfarm.services.queue.memory import MemoryBackend
@@ -133,7 +140,7 @@ def render_local(
 
 def summary_line(r: LocalResult) -> str:
     c, wall = r.counts, max(r.wall_seconds, 1e-9)
-    if r.job.settings.get("integrator") in ("pssmlt", "mmlt", "mlt"):
+    if r.job.settings.get("integrator") in MLT_INTEGRATORS:
         work = f"{c.get('mutations', 0) / wall / 1e6:.3g} M mutations/s"
     else:
         work = f"{c.get('samples', 0) / wall / 1e6:.3g} M samples/s"
