@@ -15,8 +15,8 @@ key and the sample's index, not on the batch it is traced in.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 from enum import IntEnum
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
