@@ -176,8 +176,10 @@ def fit_to_time(scene: CompiledScene, s: RenderSettings, seconds: float, workers
     spp (pt, bdpt) or mpp (MLT family, after the bootstrap's share) is scaled to fit.
 
     The probe makes the *choice* of spp/mpp machine-dependent; the render for the
-    returned settings is still a deterministic function of them.
+    returned settings is still a deterministic function of them. The kernels are
+    prepared first, or a cold cache would make the probe time numba's compiler.
     """
+    warm_up()
     return integrators.get(s.integrator).fit_to_time(
         context(scene, s), s, seconds, workers, probe_seconds
     )
@@ -200,9 +202,15 @@ class WarmUp:
         return f"loaded {self.loaded} render kernels from the cache in {self.seconds:.1f} s"
 
 
+_WARM: list[WarmUp] = []  # this process's warm_up, once
+
+
 def warm_up() -> WarmUp:
     """Compile (first run after an install or an upgrade) or load every render kernel by
-    running each integrator once on a tiny built-in scene, so that no task pays for it."""
+    running each integrator once on a tiny built-in scene, so that no task pays for it.
+    Once per process: later calls return the first call's report."""
+    if _WARM:
+        return _WARM[0]
     t0 = time.perf_counter()
     c0, l0 = jit.compile_counts()
     scene = load_job_scene("cornell")
@@ -215,4 +223,5 @@ def warm_up() -> WarmUp:
         norm = finish_bootstrap(scene, s, parts)
         run_unit(scene, s, 0, norm)
     c1, l1 = jit.compile_counts()
-    return WarmUp(c1 - c0, l1 - l0, time.perf_counter() - t0)
+    _WARM.append(WarmUp(c1 - c0, l1 - l0, time.perf_counter() - t0))
+    return _WARM[0]
