@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from mltfarm.services.kernel_api import Kernel
 from mltfarm.services.queue.base import Backend
 from mltfarm.services.settings import FarmSettings
 from mltfarm.services.storage import Storage
@@ -26,7 +27,7 @@ def get_storage(request: Request) -> Storage:
     return request.app.state.storage
 
 
-def get_kernel(request: Request):
+def get_kernel(request: Request) -> Kernel:
     st = request.app.state
     if st.kernel is None:
         from mltfarm.services.settings import load_kernel

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from mltfarm.services.jobs import LimitError, check_limits, make_job, new_job_id
+from mltfarm.services.kernel_api import Kernel
 from mltfarm.services.settings import FarmSettings
 from mltfarm.services.storage import Storage
 from pydantic import ValidationError
@@ -75,7 +76,7 @@ def check_references(scene_file: Path, root: Path) -> None:
 
 
 class Intake:
-    def __init__(self, storage: Storage, kernel, fs: FarmSettings) -> None:
+    def __init__(self, storage: Storage, kernel: Kernel, fs: FarmSettings) -> None:
         self.storage, self.kernel, self.fs = storage, kernel, fs
 
     def _load(self, source: str | Path, root: Path | None = None):

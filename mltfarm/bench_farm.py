@@ -234,7 +234,7 @@ def bench_merge(a) -> dict:
     from mltfarm.services.queue.redis_backend import RedisBackend
     from mltfarm.services.render import imageio, kernel
     from mltfarm.services.settings import FarmSettings
-    from mltfarm.services.storage import Storage, encode_result
+    from mltfarm.services.storage import Storage
 
     n, w, h = a.results, a.width, a.height
     env = {"MLTFARM_CHECKPOINT_INTERVAL_SECONDS": "1", "MLTFARM_PREVIEW_INTERVAL_SECONDS": "2",
@@ -253,7 +253,7 @@ def bench_merge(a) -> dict:
         b.transition(job.id, (JobState.QUEUED,), JobState.RENDERING, {"started_at": time.time()})
         b.enqueue(job.id, "u", list(range(n)), [1.0] * n)
         results = [kernel.UnitResult(film=fl, counts={"samples": 1.0}) for fl in films]
-        prod = _Producer(st, job.id, [encode_result(r) for r in results])
+        prod = _Producer(st, job.id, [r.to_bytes() for r in results])
         merger = f.start("merger")
         time.sleep(2.0)
         claimed: list[ClaimedTask] = []

@@ -22,6 +22,7 @@ from mltfarm.services.jobs import (
     check_limits,
     make_job,
 )
+from mltfarm.services.kernel_api import Kernel
 from mltfarm.services.merger import Merger
 from mltfarm.services.queue.base import QueueConfig
 from mltfarm.services.queue.memory import MemoryBackend
@@ -39,8 +40,8 @@ class LocalResult:
     counts: dict[str, float] = field(default_factory=dict)
 
 
-def prepare(kernel, source: str | Path, params: RenderParams, fs: FarmSettings,
-            workers: int | None = None):  # fmt: skip
+def prepare(kernel: Kernel, source: str | Path, params: RenderParams, fs: FarmSettings,
+            workers: int | None = None) -> tuple[Any, Any, Any]:  # fmt: skip
     """Load the scene, check limits, and build kernel settings and the plan.
 
     With a time budget and neither spp nor mpp given, the kernel sizes the job to

@@ -31,10 +31,11 @@ from typing import Any
 import numpy as np
 
 from .jobs import JobState
+from .kernel_api import Kernel
 from .prefetch import Prefetcher
 from .queue.base import TRANSIENT, Backend
 from .settings import FarmSettings, load_kernel
-from .storage import Storage, decode_result, encode_result
+from .storage import Storage
 from .supervisor import ServiceHeartbeat
 
 log = logging.getLogger("mltfarm.merger")
@@ -67,7 +68,8 @@ class JobMerge:
 
 
 class Merger:
-    def __init__(self, backend: Backend, settings: FarmSettings, kernel=None) -> None:
+    def __init__(self, backend: Backend, settings: FarmSettings, kernel: Kernel | None = None
+                 ) -> None:  # fmt: skip
         self.backend = backend
         self.settings = settings
         self.kernel = kernel or load_kernel(settings.kernel_module)
@@ -102,7 +104,7 @@ class Merger:
     def _read(self, job_id: str, idx: int, path: str | None):
         """One unit result from the store (also run by the prefetch threads)."""
         path = path or self.backend.task_info(job_id, f"u{idx}").get("result", "")
-        return decode_result(self.kernel, self.storage.read_bytes(path))
+        return self.kernel.UnitResult.from_bytes(self.storage.read_bytes(path))
 
     def _load(self, js: JobMerge, idx: int, path: str | None = None):
         if idx in js.cache:
@@ -166,7 +168,7 @@ class Merger:
         else:
             raise ValueError(f"job {js.job_id}: unknown merge checkpoint format {magic!r}")
         js.prefix_k = js.ckpt_k = int(kk)
-        js.prefix = self.fold(None, decode_result(self.kernel, data[off:]))
+        js.prefix = self.fold(None, self.kernel.UnitResult.from_bytes(data[off:]))
         js.seen = set(range(js.prefix_k))
 
     # -- merging ----------------------------------------------------------------------------------
@@ -238,7 +240,7 @@ class Merger:
         if js.prefix is None or js.prefix_k == js.ckpt_k:
             return
         head = _HDR.pack(_MAGIC, js.prefix_k, len(js.folds)) + js.folds.tobytes()
-        data = head + encode_result(js.prefix)
+        data = head + js.prefix.to_bytes()
         self.storage.write_bytes(self.storage.checkpoint_rel(js.job_id), data, fsync=True)
         if not self.settings.keep_unit_results:
             for i in range(js.ckpt_k, js.prefix_k):

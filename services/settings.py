@@ -9,11 +9,12 @@ import importlib
 import os
 from functools import lru_cache
 from pathlib import Path
-from types import ModuleType
-from typing import Literal
+from typing import Literal, cast
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from .kernel_api import KERNEL_NAMES, Kernel
 
 DEFAULT_KERNEL = "mltfarm.services.render.kernel"
 
@@ -105,9 +106,13 @@ def get_settings() -> FarmSettings:
     return FarmSettings()
 
 
-def load_kernel(module: str | None = None) -> ModuleType:
+def load_kernel(module: str | None = None) -> Kernel:
     """The render kernel module (``MLTFARM_KERNEL_MODULE`` overrides it, e.g. in tests)."""
-    return importlib.import_module(module or get_settings().kernel_module)
+    mod = importlib.import_module(module or get_settings().kernel_module)
+    missing = [n for n in KERNEL_NAMES if not hasattr(mod, n)]
+    if missing:
+        raise ImportError(f"kernel module {mod.__name__} lacks {', '.join(missing)}")
+    return cast(Kernel, mod)
 
 
 def export_numba_cache_dir(settings: FarmSettings) -> None:

@@ -29,7 +29,7 @@ from typing import Any
 
 from .blobs import FILE_MODE, BlobMissingError, Blobs, FileBlobs, RedisBlobs, open_blobs
 
-__all__ = ["Storage", "BlobMissingError", "FILE_MODE", "encode_result", "decode_result"]
+__all__ = ["Storage", "BlobMissingError", "FILE_MODE"]
 
 
 class Storage:
@@ -210,43 +210,3 @@ class Storage:
         """Drop films, parts and checkpoints of a finished job; keep outputs and source."""
         for sub in ("units", "boot", "merge"):
             self.blobs.delete_tree(f"jobs/{job_id}/{sub}")
-
-
-# -- unit result files (to become the render side's one codec, see issue 15 item 6) -------------
-_RESULT_MAGIC = b"MLTFUR1\n"
-
-
-def encode_result(r) -> bytes:
-    """A unit result as ``magic, header length, JSON header, raw film bytes``; the header
-    is padded so the film starts on an 8-byte boundary (byte-shuffle compression works on
-    whole float64 words).
-
-    Decoding is a zero-copy ``np.frombuffer`` (several times faster than the kernel's npz),
-    which matters to the merger. Results with more than ``film`` and ``counts`` use the
-    kernel's own ``to_bytes``."""
-    import dataclasses
-    import json
-
-    import numpy as np
-
-    names = {f.name for f in dataclasses.fields(r)} if dataclasses.is_dataclass(r) else set()
-    if names != {"film", "counts"}:
-        return r.to_bytes()
-    film = np.ascontiguousarray(r.film)
-    counts = {str(k): float(v) for k, v in r.counts.items()}
-    head = json.dumps({"shape": film.shape, "dtype": film.dtype.str, "counts": counts}).encode()
-    head += b" " * (-(16 + len(head)) % 8)
-    return b"".join([_RESULT_MAGIC, len(head).to_bytes(8, "little"), head, film.tobytes()])
-
-
-def decode_result(kernel, data: bytes):
-    import json
-
-    import numpy as np
-
-    if not data.startswith(_RESULT_MAGIC):
-        return kernel.UnitResult.from_bytes(data)
-    n = int.from_bytes(data[8:16], "little")
-    head = json.loads(data[16 : 16 + n])
-    film = np.frombuffer(data, dtype=np.dtype(head["dtype"]), offset=16 + n)
-    return kernel.UnitResult(film=film.reshape(head["shape"]), counts=dict(head["counts"]))

@@ -72,3 +72,22 @@ def test_the_checker_sees_relative_and_absolute_imports():
     names = {n for _, n in _imports(p)}
     assert "mltfarm.services.jobs" in names  # from ..jobs import Job
     assert any(n.startswith("mltfarm.services.queue") for n in names)
+
+
+def test_both_kernels_provide_the_kernel_contract() -> None:
+    """services.kernel_api names what the farm uses of a kernel; the real kernel and the
+    farm tests' fake must both provide all of it (load_kernel refuses a module that
+    does not)."""
+    import importlib
+
+    from mltfarm.services.kernel_api import KERNEL_NAMES
+    from mltfarm.services.settings import load_kernel
+
+    for module in ("mltfarm.services.render.kernel", "tests.farm.fake_kernel"):
+        mod = importlib.import_module(module)
+        assert [n for n in KERNEL_NAMES if not hasattr(mod, n)] == [], module
+        assert load_kernel(module) is mod
+    import pytest
+
+    with pytest.raises(ImportError, match="lacks"):
+        load_kernel("mltfarm.services.jobs")

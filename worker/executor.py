@@ -38,9 +38,7 @@ class TaskRunner:
 
     def __init__(self, storage: dict[str, Any], kernel_module: str) -> None:
         from mltfarm.services.settings import load_kernel
-        from mltfarm.services.storage import Storage, encode_result
-
-        self._encode = encode_result
+        from mltfarm.services.storage import Storage
 
         self.kernel = load_kernel(kernel_module)
         self.storage = Storage.from_spec(storage)
@@ -83,7 +81,7 @@ class TaskRunner:
                 if req.get("norm"):
                     norm = k.Normalization.from_bytes(self.storage.read_bytes(req["norm"]))
                 r = k.run_unit(scene, s, int(req["unit"]), norm)
-                data = self._encode(r)
+                data = r.to_bytes()
                 counts = {str(n): float(v) for n, v in dict(r.counts).items()}
             else:
                 raise ValueError(f"unknown op {op!r}")

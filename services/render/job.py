@@ -7,6 +7,7 @@ it imports neither (the integrator registry is consulted lazily, at validation).
 from __future__ import annotations
 
 import io
+import json
 import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -112,10 +113,34 @@ class Record:
             return cls(**kw)
 
 
+_RESULT_MAGIC = b"MLTFUR1\n"
+
+
 @dataclass
 class UnitResult(Record):
-    film: np.ndarray  # (H, W, 3) float64 sum of splats
+    """A unit's film and counts. Its bytes are ``magic, header length, JSON header, raw
+    film``, the header padded so that the film starts on an 8-byte boundary: decoding is
+    a zero-copy ``np.frombuffer`` (several times faster than npz, which matters to the
+    merger), and byte-shuffle compression sees whole float64 words."""
+
+    film: np.ndarray  # (H, W, 3) float64 sum of splats; (2, H, W, 3) with separate_direct
     counts: dict[str, float]
+
+    def to_bytes(self) -> bytes:
+        film = np.ascontiguousarray(self.film)
+        counts = {str(k): float(v) for k, v in self.counts.items()}
+        head = json.dumps({"shape": film.shape, "dtype": film.dtype.str, "counts": counts})
+        raw = head.encode() + b" " * (-(16 + len(head.encode())) % 8)
+        return b"".join([_RESULT_MAGIC, len(raw).to_bytes(8, "little"), raw, film.tobytes()])
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> UnitResult:
+        if not data.startswith(_RESULT_MAGIC):
+            raise ValueError("not a unit result (bad magic)")
+        n = int.from_bytes(data[8:16], "little")
+        head = json.loads(data[16 : 16 + n])
+        film = np.frombuffer(data, dtype=np.dtype(head["dtype"]), offset=16 + n)
+        return cls(film=film.reshape(head["shape"]), counts=dict(head["counts"]))
 
 
 @dataclass

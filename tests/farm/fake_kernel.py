@@ -14,14 +14,19 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-# The kernel's own settings and plan types, so the farm parses and plans job settings
-# exactly as with the real kernel (a copy here had drifted: chains defaulted to 256).
-from mltfarm.services.render.kernel import Plan, RenderSettings  # noqa: F401 (kernel API)
+# The kernel's own settings, plan and unit-result types, so the farm parses and plans job
+# settings and encodes results exactly as with the real kernel (a copy here had drifted:
+# chains defaulted to 256).
+from mltfarm.services.render.kernel import (  # noqa: F401 (kernel API)
+    Plan,
+    RenderSettings,
+    UnitResult,
+)
 
 
 class NoLightError(RuntimeError):
@@ -61,20 +66,6 @@ class Normalization:
     @staticmethod
     def from_bytes(b: bytes) -> Normalization:
         return Normalization(float(json.loads(b)["b"]))
-
-
-@dataclass
-class UnitResult:
-    film: np.ndarray
-    counts: dict = field(default_factory=dict)
-
-    def to_bytes(self) -> bytes:
-        return _blob({"film": self.film, "counts": np.array(json.dumps(self.counts))})
-
-    @staticmethod
-    def from_bytes(b: bytes) -> UnitResult:
-        d = _unblob(b)
-        return UnitResult(d["film"], json.loads(str(d["counts"])))
 
 
 TINY = {

@@ -194,8 +194,9 @@ def test_merge_counts_see_a_unit_folded_twice_and_one_missing():
 def test_the_fake_kernel_uses_the_kernels_settings_and_plan_types():
     """The farm parses job settings with the kernel's RenderSettings; a copy in the fake
     kernel had drifted from it (its chains default was 256, the kernel's is per integrator)."""
-    from mltfarm.services.render import kernel
+    from mltfarm.services.render import integrators, kernel
 
     assert fk.RenderSettings is kernel.RenderSettings and fk.Plan is kernel.Plan
+    assert fk.UnitResult is kernel.UnitResult  # one codec for unit results
     s = fk.RenderSettings.from_dict({"integrator": "pssmlt", "mpp": 8, "seed": 3})
-    assert s.chains == kernel.default_chains("pssmlt")
+    assert s.chains == integrators.get("pssmlt").traits.default_chains

@@ -9,7 +9,7 @@ import uuid
 import numpy as np
 import pytest
 from mltfarm.services.blobs import CHUNK, BlobMissingError, RedisBlobs
-from mltfarm.services.storage import Storage, decode_result, encode_result
+from mltfarm.services.storage import Storage
 
 from tests.farm import fake_kernel as fk
 
@@ -51,9 +51,9 @@ def test_round_trip_is_exact_at_every_chunk_boundary(blobs, size):
 def test_a_film_comes_back_bitwise_and_smaller(blobs):
     st = Storage(blobs=blobs)
     r = fk.UnitResult(film=_film((500, 800, 3)), counts={"samples": 4.0})
-    raw = encode_result(r)
+    raw = r.to_bytes()
     st.write_bytes("jobs/j/units/u3.a1.bin", raw)
-    back = decode_result(fk, st.read_bytes("jobs/j/units/u3.a1.bin"))
+    back = fk.UnitResult.from_bytes(st.read_bytes("jobs/j/units/u3.a1.bin"))
     assert back.film.tobytes() == r.film.tobytes() and back.counts == r.counts
     stored = sum(len(v) for k, v in blobs.r.hgetall(blobs.key("jobs/j/units/u3.a1.bin")).items()
                  if k != b"meta")  # fmt: skip
