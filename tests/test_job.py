@@ -27,3 +27,13 @@ def test_other_bytes_are_refused_and_other_records_use_npz() -> None:
     n = Normalization(b=0.5, chain_start=np.arange(3), chain_depth=np.zeros(3, np.int64))
     back = Normalization.from_bytes(n.to_bytes())
     assert back.b == 0.5 and np.array_equal(back.chain_start, n.chain_start)
+
+
+def test_exr_metadata_keeps_counts_beyond_32_bits(tmp_path) -> None:
+    """A long render traces more than 2^31 rays; EXR int attributes are 32-bit."""
+    from mltfarm.services.render.imageio import read_exr, write_exr
+
+    meta = {"rays": 5_000_000_000, "samples": 7, "b": 0.25, "ok": True}
+    write_exr(tmp_path / "x.exr", np.zeros((2, 3, 3), np.float32), meta)
+    _, back = read_exr(tmp_path / "x.exr")
+    assert int(back["rays"]) == 5_000_000_000 and back["samples"] == 7 and back["ok"] == 1

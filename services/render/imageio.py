@@ -12,7 +12,8 @@ METADATA_PREFIX = "mltfarm:"
 
 def write_exr(path: Path | str, img: np.ndarray, metadata: dict[str, object] | None = None) -> None:
     """Write (H, W, 3) float32 RGB with zip compression; metadata become string,
-    int or float attributes named ``mltfarm:<key>`` (other values as JSON)."""
+    int or float attributes named ``mltfarm:<key>`` (ints beyond 32 bits as decimal strings,
+    other values as JSON)."""
     import OpenImageIO as oiio
 
     path = Path(path)
@@ -25,6 +26,10 @@ def write_exr(path: Path | str, img: np.ndarray, metadata: dict[str, object] | N
         name = METADATA_PREFIX + key
         if isinstance(value, bool):
             spec.attribute(name, int(value))
+        elif isinstance(value, int) and not -(2**31) <= value < 2**31:
+            # EXR int attributes are 32-bit (OIIO raises bad_cast): a long render's ray
+            # count is written as its decimal string
+            spec.attribute(name, str(value))
         elif isinstance(value, int | float | str):
             spec.attribute(name, value)
         else:
