@@ -102,9 +102,10 @@ def _shadows(n: int) -> Shadows:
 
 @lru_cache(maxsize=2)
 def _buffers(n: int) -> tuple[Paths, Paths, Shadows]:
-    """The loop state's buffers for batches of n paths, reused from batch to batch (fresh
-    pages cost more than the kernels that fill them; every kernel writes a row before it
-    reads it, so nothing leaks from one batch into the next)."""
+    """The loop state's buffers for batches of n paths, reused from batch to batch instead
+    of allocated and page-faulted again (every kernel writes a row before it reads it, so
+    nothing leaks from one batch into the next). One render at a time per process, as
+    the executors run them."""
     return _paths(n), _paths(n), _shadows(n)
 
 
