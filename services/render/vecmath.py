@@ -13,8 +13,6 @@ from .jit import lane
 
 Vec3 = tuple[float, float, float]
 
-# Rec. 709 luminance weights (Mitsuba 3's luminance()).
-LUM_R, LUM_G, LUM_B = 0.212671, 0.715160, 0.072169
 
 
 @lane
@@ -69,11 +67,6 @@ def normalize(a):
 @lane
 def max3(a):
     return max(a[0], max(a[1], a[2]))
-
-
-@lane
-def luminance(a):
-    return LUM_R * a[0] + LUM_G * a[1] + LUM_B * a[2]
 
 
 @lane
