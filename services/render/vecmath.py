@@ -14,7 +14,6 @@ from .jit import lane
 Vec3 = tuple[float, float, float]
 
 
-
 @lane
 def add(a, b):
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
