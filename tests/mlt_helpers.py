@@ -361,3 +361,19 @@ def mp_unit(key: str, settings_dict: dict, unit: int, norm_bytes: bytes | None) 
     s = kernel.RenderSettings.from_dict(settings_dict)
     norm = None if norm_bytes is None else kernel.Normalization.from_bytes(norm_bytes)
     return kernel.run_unit(scene(key), s, unit, norm).to_bytes()
+
+
+def farm_render(pool, key: str, s: kernel.RenderSettings, pl: kernel.Plan):
+    """What the farm does, on ``pool``'s worker processes and as bytes: the bootstrap
+    parts and then the units, each submitted in reverse order, reduced in unit order.
+    Returns (norm, merged UnitResult, image, metadata)."""
+    cs, sd = scene(key), s.to_dict()
+    boot = [pool.submit(mp_bootstrap, key, sd, a, b) for a, b in reversed(pl.bootstrap_ranges)]
+    parts = [kernel.BootstrapPart.from_bytes(f.result()) for f in boot]
+    norm = kernel.finish_bootstrap(cs, s, parts)
+    futs = {u: pool.submit(mp_unit, key, sd, u, norm.to_bytes())
+            for u in reversed(range(pl.n_units))}  # fmt: skip
+    tot = kernel.merge_films([kernel.UnitResult.from_bytes(futs[u].result())
+                              for u in range(pl.n_units)])  # fmt: skip
+    img, meta = kernel.assemble(cs, s, tot, norm, pl.n_units)
+    return norm, tot, img, meta

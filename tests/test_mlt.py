@@ -336,16 +336,7 @@ def test_units_in_any_order_and_in_two_processes_give_a_bitwise_identical_image(
             shuffled = mh.Render(*kernel.assemble(cs, s, tot, canonical.norm, pl.n_units),
                                 tot.counts, tot.film, canonical.norm)  # fmt: skip
             # The farm: bootstrap parts and units on two worker processes, as bytes.
-            sd = s.to_dict()
-            boot = [pool.submit(mh.mp_bootstrap, "cornell", sd, a, b)
-                    for a, b in reversed(pl.bootstrap_ranges)]  # fmt: skip
-            parts = [kernel.BootstrapPart.from_bytes(f.result()) for f in boot]
-            norm = kernel.finish_bootstrap(cs, s, parts)
-            futs = {u: pool.submit(mh.mp_unit, "cornell", sd, u, norm.to_bytes())
-                    for u in reversed(range(pl.n_units))}  # fmt: skip
-            units = [kernel.UnitResult.from_bytes(futs[u].result()) for u in range(pl.n_units)]
-            tot = kernel.merge_films(units)
-            img, meta = kernel.assemble(cs, s, tot, norm, pl.n_units)
+            norm, tot, img, meta = mh.farm_render(pool, "cornell", s, pl)
             assert norm.b == canonical.norm.b
             assert norm.chain_start.tobytes() == canonical.norm.chain_start.tobytes()
             for other_img, other_film in ((shuffled.img, shuffled.film), (img, tot.film)):

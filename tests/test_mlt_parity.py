@@ -109,17 +109,8 @@ def test_mlt_units_in_any_order_and_in_two_processes_give_a_bitwise_identical_im
     by_unit = {u: kernel.run_unit(cs, s, u, canonical.norm) for u in order}
     shuffled = kernel.merge_films([by_unit[u] for u in range(pl.n_units)])
     assert shuffled.film.tobytes() == canonical.film.tobytes()
-    sd = s.to_dict()
     with cf.ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
-        boot = [pool.submit(mh.mp_bootstrap, "cornell", sd, a, b)
-                for a, b in reversed(pl.bootstrap_ranges)]  # fmt: skip
-        parts = [kernel.BootstrapPart.from_bytes(f.result()) for f in boot]
-        norm = kernel.finish_bootstrap(cs, s, parts)
-        futs = {u: pool.submit(mh.mp_unit, "cornell", sd, u, norm.to_bytes())
-                for u in reversed(range(pl.n_units))}  # fmt: skip
-        units = [kernel.UnitResult.from_bytes(futs[u].result()) for u in range(pl.n_units)]
-    tot = kernel.merge_films(units)
-    img, meta = kernel.assemble(cs, s, tot, norm, pl.n_units)
+        norm, tot, img, meta = mh.farm_render(pool, "cornell", s, pl)
     assert norm.b == canonical.norm.b
     assert norm.chain_start.tobytes() == canonical.norm.chain_start.tobytes()
     assert tot.film.tobytes() == canonical.film.tobytes()
