@@ -13,7 +13,7 @@ from chi2 import chi2_test, sidak
 from mltfarm.services.render import bsdfs
 from mltfarm.services.render.bsdfs import conductor, dielectric
 from mltfarm.services.render.bsdfs import microfacet as mf
-from mltfarm.services.render.frame import build_frame, to_local, to_world
+from mltfarm.services.render.frame import Frame
 from mltfarm.services.render.scene.compiled import (
     BECKMANN,
     CONDUCTOR,
@@ -88,15 +88,15 @@ def run_chi2(mt, wo_deg, seed, n=250_000, res=64, ires=10, expected_total=None):
 def test_frame_orthonormal_right_handed_roundtrip():
     rng = np.random.default_rng(1)
     n = np.vstack([random_dirs(rng, 1000), [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, -0.0]]])
-    F = build_frame(n)
-    assert F.shape == (len(n), 3, 3)
+    f = Frame(n)
+    F = np.stack([f.s, f.t, f.n], axis=2)  # columns s, t, n: local -> world
     np.testing.assert_allclose(np.einsum("kji,kjl->kil", F, F), np.tile(np.eye(3), (len(n), 1, 1)),
                                atol=1e-12)  # fmt: skip
     np.testing.assert_allclose(np.linalg.det(F), 1.0, atol=1e-12)
     np.testing.assert_allclose(F[:, :, 2], n)
     v = random_dirs(rng, len(n))
-    np.testing.assert_allclose(to_world(F, to_local(F, v)), v, atol=1e-12)
-    np.testing.assert_allclose(to_local(F, n), np.tile([0.0, 0.0, 1.0], (len(n), 1)), atol=1e-12)
+    np.testing.assert_allclose(f.to_world(f.to_local(v)), v, atol=1e-12)
+    np.testing.assert_allclose(f.to_local(n), np.tile([0.0, 0.0, 1.0], (len(n), 1)), atol=1e-12)
 
 
 def test_erf_erfinv_match_scipy():

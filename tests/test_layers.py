@@ -7,6 +7,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 # where each layer's code lives, and the mltfarm.* packages it may not import
 FORBIDDEN = {
@@ -74,7 +76,7 @@ def test_the_checker_sees_relative_and_absolute_imports():
     assert any(n.startswith("mltfarm.services.queue") for n in names)
 
 
-def test_both_kernels_provide_the_kernel_contract() -> None:
+def test_both_kernels_provide_the_kernel_contract(monkeypatch: pytest.MonkeyPatch) -> None:
     """services.kernel_api names what the farm uses of a kernel; the real kernel and the
     farm tests' fake must both provide all of it (load_kernel refuses a module that
     does not)."""
@@ -83,11 +85,11 @@ def test_both_kernels_provide_the_kernel_contract() -> None:
     from mltfarm.services.kernel_api import KERNEL_NAMES
     from mltfarm.services.settings import load_kernel
 
+    monkeypatch.syspath_prepend(str(ROOT))  # tests.farm.fake_kernel, run alone too
+
     for module in ("mltfarm.services.render.kernel", "tests.farm.fake_kernel"):
         mod = importlib.import_module(module)
         assert [n for n in KERNEL_NAMES if not hasattr(mod, n)] == [], module
         assert load_kernel(module) is mod
-    import pytest
-
     with pytest.raises(ImportError, match="lacks"):
         load_kernel("mltfarm.services.jobs")

@@ -15,9 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import bsdfs
+from ..bsdfs import IMPORTANCE, RADIANCE
+from ..frame import Frame, dot, unit
 from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
-from .common import IMPORTANCE, RADIANCE, Frame, SceneContext
-from .subpath import LIGHT, SURFACE, Subpaths, convert_density, dot, shading_correction
+from .common import SceneContext
+from .subpath import LIGHT, SURFACE, Subpaths, convert_density, shading_correction
 
 
 @dataclass
@@ -25,10 +27,6 @@ class Connection:
     L: np.ndarray  # (n, 3) MIS-weighted contribution (0 where invalid)
     pixel: np.ndarray  # (n,) int64 target pixel for t == 1 strategies (else -1)
     rays: int = 0
-
-
-def _unit(w: np.ndarray) -> np.ndarray:
-    return w / np.maximum(np.linalg.norm(w, axis=-1, keepdims=True), 1e-300)
 
 
 def _f(ctx: SceneContext, mid, ns, ng, wo, wi, mode: int) -> np.ndarray:
@@ -212,9 +210,9 @@ def mis_weight(ctx, cam: Subpaths, lp: Subpaths, lanes, s, t, pt, ptm, qs, qsm, 
     c_delta[rows, i_pt] = False
     l_delta[rows[has_qs], i_qs[has_qs]] = False
 
-    w_ptm = _unit(ptm["p"] - pt["p"])
-    w_qs = _unit(qs["p"] - pt["p"])
-    w_qsm = _unit(qsm["p"] - qs["p"])
+    w_ptm = unit(ptm["p"] - pt["p"])
+    w_qs = unit(qs["p"] - pt["p"])
+    w_qsm = unit(qsm["p"] - qs["p"])
     is_light_qs = qs["kind"] == LIGHT
     # pt's reverse density: sampled from qs (s > 0) or as a light origin (s == 0).
     pdf_qs_to_pt = np.zeros(k)

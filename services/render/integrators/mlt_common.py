@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..film import Film
+from ..frame import LUMINANCE
 from ..job import RNG_DIRECT, RNG_PROBE, BootstrapPart, NoLightError, Normalization, Plan, unit_rng
 from ..sampling import AliasTable
 from ..scene.compiled import LIGHT_POINT, LIGHT_SPOT
@@ -37,7 +38,6 @@ DOMAIN_DIRECT = 4
 DOMAIN_STRATEGY = 5
 DIRECT_SPP = 16  # Mitsuba 0.6 MLT's directSamples
 DIRECT_UNIT_SAMPLES = 1 << 18
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 Contribution = Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray, int]]
 
 

@@ -36,11 +36,12 @@ import numpy as np
 
 from .. import bsdfs
 from ..accel import offset_ray_origin
-from ..frame import coordinate_system
+from ..bsdfs import RADIANCE
+from ..frame import coordinate_system, dot, to_local, to_world, unit
 from ..sampling import square_to_cosine_hemisphere, square_to_uniform_cone, square_to_uniform_sphere
 from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
-from .common import RADIANCE, SceneContext, to_local, to_world
-from .mlt_path import _EPS_T, Measure, Paths, dot, is_delta_light, unit
+from .common import SceneContext
+from .mlt_path import _EPS_T, Measure, Paths, is_delta_light
 from .pss import uniforms
 
 RatioOf = Callable[[Measure], tuple[np.ndarray, np.ndarray]]

@@ -54,20 +54,13 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .. import bsdfs
+from ..bsdfs import RADIANCE
+from ..frame import LUMINANCE, Frame, dot, to_local
 from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
-from .common import RADIANCE, Frame, SceneContext, to_local
+from .common import SceneContext
 from .connect import _emission_pdf_dir
 
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 _EPS_T = 1.0 - 1e-12  # u1 that forces the transmission lobe of a dielectric
-
-
-def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("...j,...j->...", a, b)
-
-
-def unit(w: np.ndarray) -> np.ndarray:
-    return w / np.maximum(np.linalg.norm(w, axis=-1, keepdims=True), 1e-300)
 
 
 @dataclass

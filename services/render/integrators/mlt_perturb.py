@@ -24,10 +24,10 @@ from __future__ import annotations
 import numpy as np
 
 from ..accel import offset_ray_origin
-from ..frame import coordinate_system
+from ..frame import coordinate_system, dot, unit
 from .common import SceneContext
 from .mlt_mutations import Draft, camera_ray, lens_perturbable, lens_vertex, visible, walk
-from .mlt_path import Measure, Paths, dot, is_delta_light, unit
+from .mlt_path import Measure, Paths, is_delta_light
 
 
 def lens_radii(ctx: SceneContext, r1: float | None, r2: float | None) -> tuple[float, float]:

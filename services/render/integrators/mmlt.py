@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..frame import LUMINANCE
 from .common import SceneContext
 from .connect import connect
 from .subpath import camera_dims, camera_subpaths, light_dims, light_subpaths
-
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 def dims(max_depth: int) -> int:

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..frame import LUMINANCE
 from .bdpt import contributions
 from .common import SceneContext
 from .subpath import camera_dims, light_dims
-
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 def dims(max_depth: int) -> int:

@@ -23,7 +23,9 @@ import numpy as np
 
 from .. import bsdfs
 from ..accel import offset_ray_origin
-from .common import IMPORTANCE, RADIANCE, Frame, SceneContext
+from ..bsdfs import IMPORTANCE, RADIANCE
+from ..frame import Frame, dot
+from .common import SceneContext
 
 CAMERA = 0
 LIGHT = 1
@@ -36,10 +38,6 @@ def camera_dims(max_depth: int) -> int:
 
 def light_dims(max_depth: int) -> int:
     return 5 + 3 * max_depth
-
-
-def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("...j,...j->...", a, b)
 
 
 @dataclass

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..frame import LUMINANCE
 from . import shapes as prim
 from .compiled import (
     BECKMANN,
@@ -35,8 +36,6 @@ from .model import (
     Shape,
     SpotLight,
 )
-
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 class SceneError(ValueError):
