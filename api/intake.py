@@ -108,6 +108,8 @@ class Intake:
                 settings.pop(key, None)
             try:
                 s = self.kernel.RenderSettings.from_dict(settings)
+                if params.time_budget and not ({"spp", "mpp"} & params.model_fields_set):
+                    s = self.kernel.for_time_budget(scene, s)  # the deadline ends it
                 plan = self.kernel.plan(scene, s)
             except (ValueError, TypeError, AssertionError) as e:
                 raise InputError(422, f"invalid settings: {e}") from e

@@ -5,6 +5,7 @@
     python -m mltfarm.bench_farm api --clients 100 --seconds 30
     python -m mltfarm.bench_farm overhead --spp 96 --width 400 --height 250
     python -m mltfarm.bench_farm scaling --spp 48 --width 400 --height 250
+    python -m mltfarm.bench_farm budget --scene door --seconds 20 [--integrators pt mlt]
 
 Each benchmark starts its own private redis-server on a free loopback port and its own
 processes, and removes its temporary files at the end.
@@ -158,6 +159,52 @@ def bench_scaling(a) -> dict:
     t2 = _farm_render(a, [1, 1])
     return {"one_worker_seconds": t1, "two_workers_seconds": t2,
             "efficiency": t1 / (2 * t2), "target": ">= 0.90"}  # fmt: skip
+
+
+def bench_budget(a) -> dict:
+    """``--time T`` without spp/mpp, per integrator: wall seconds on the local farm (from
+    the call to the written EXR) and on a farm of processes (from submit to done), and
+    the work done; the goal is every wall within 5 % of T."""
+    from mltfarm.api.client import FarmClient
+    from mltfarm.local import render_local
+    from mltfarm.services.jobs import RenderParams
+
+    T = a.seconds
+    size = {"width": a.width, "height": a.height}
+    rows: dict[str, dict] = {}
+    tmp = Path(tempfile.mkdtemp(prefix="mltfarm-bench-"))
+    try:
+        for integ in a.integrators:
+            p = RenderParams(integrator=integ, time_budget=T, seed=1, **size)
+            r = render_local(a.scene, p, tmp / f"{integ}.exr", workers=2)
+            work = r.counts.get("mutations") or r.counts.get("samples")
+            rows[integ] = {"local_seconds": r.wall_seconds, "local_ratio": r.wall_seconds / T,
+                           "local_units": [r.job.units_done, r.job.n_units],
+                           "local_work": work}  # fmt: skip
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    with farm() as f:
+        api = f.api()
+        f.start("scheduler")
+        f.start("merger")
+        f.start("worker", "--procs", "2")
+        c = FarmClient(api, TOKEN)
+        warm = c.submit(a.scene, {"spp": 1, "width": 16, "height": 16})  # workers compile/load
+        c.wait(warm["id"], poll=0.2)
+        for integ in a.integrators:
+            t0 = time.perf_counter()
+            job = c.submit(a.scene, {"integrator": integ, "time_budget": T, "seed": 1, **size})
+            done = c.wait(job["id"], poll=0.05)
+            dt = time.perf_counter() - t0
+            rows[integ].update(farm_seconds=dt, farm_ratio=dt / T, farm_state=done["state"])
+    print(f"\n--time {T:g} s on {a.scene} ({a.width}x{a.height}), 2 worker processes")
+    print(f"{'integrator':10s} {'local s':>8s} {'ratio':>6s} {'units':>10s} "
+          f"{'farm s':>8s} {'ratio':>6s}")  # fmt: skip
+    for integ, r in rows.items():
+        units = f"{r['local_units'][0]}/{r['local_units'][1]}"
+        print(f"{integ:10s} {r['local_seconds']:8.2f} {r['local_ratio']:6.3f} {units:>10s} "
+              f"{r['farm_seconds']:8.2f} {r['farm_ratio']:6.3f}")  # fmt: skip
+    return {"seconds": T, "rows": rows, "target": "every ratio within 0.95 .. 1.05"}
 
 
 def _vm_hwm(pid: int) -> int:
@@ -358,7 +405,8 @@ def bench_api(a) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_farm", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    ap.add_argument("which", choices=["overhead", "scaling", "merge", "api", "all"])
+    ap.add_argument("which", choices=["overhead", "scaling", "merge", "api", "budget", "all"])
+    ap.add_argument("--integrators", nargs="+", default=["pt", "bdpt", "pssmlt", "mmlt", "mlt"])
     ap.add_argument("--scene", default="cornell")
     ap.add_argument("--integrator", default="pt")
     ap.add_argument("--spp", type=int, default=96)
@@ -381,10 +429,12 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     out: dict[str, dict] = {}
     for name, fn in (("merge", bench_merge), ("api", bench_api), ("overhead", bench_overhead),
-                     ("scaling", bench_scaling)):  # fmt: skip
+                     ("scaling", bench_scaling), ("budget", bench_budget)):  # fmt: skip
         if a.which in (name, "all"):
             if name == "merge":
                 a.width, a.height = a.width or 800, a.height or 500
+            elif name == "budget":
+                a.width, a.height = a.width or 160, a.height or 90
             elif a.width is None:
                 a.width, a.height = 400, 250
             out[name] = fn(a)

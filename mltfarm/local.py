@@ -44,15 +44,15 @@ def prepare(kernel: Kernel, source: str | Path, params: RenderParams, fs: FarmSe
             workers: int | None = None) -> tuple[Any, Any, Any]:  # fmt: skip
     """Load the scene, check limits, and build kernel settings and the plan.
 
-    With a time budget and neither spp nor mpp given, the kernel sizes the job to
-    the budget on this machine (``fit_to_time``); the deadline stays as a guard.
+    With a time budget and neither spp nor mpp given, the plan holds more work than
+    fits (``for_time_budget``) and the deadline ends the render; with either given,
+    the deadline is only a guard.
     """
     scene = kernel.load_job_scene(source)
     check_limits(params, scene.width, scene.height, fs)
     s = kernel.RenderSettings.from_dict(params.to_settings_dict())
-    fit = getattr(kernel, "fit_to_time", None)
-    if params.time_budget and fit and not ({"spp", "mpp"} & params.model_fields_set):
-        s = fit(scene, s, params.time_budget, workers or os.cpu_count() or 1)
+    if params.time_budget and not ({"spp", "mpp"} & params.model_fields_set):
+        s = kernel.for_time_budget(scene, s)
     return scene, s, kernel.plan(scene, s)
 
 
@@ -73,16 +73,15 @@ def render_local(
 ) -> LocalResult:
     """Render one job on an embedded farm. ``on_status`` hears what takes time before the
     first task: compiling the render kernels (the first run after an install or upgrade)
-    or loading them from the cache."""
+    or loading them from the cache.
+
+    A time budget counts from this call to the written EXR, less a first-time compile
+    of the kernels (the clock restarts once the first worker is ready, and says so)."""
     fs = settings or FarmSettings()
     kernel = load_kernel(fs.kernel_module)
     t0 = time.perf_counter()
+    t0_wall = time.time()
     say = on_status or (lambda _msg: None)
-    warm = getattr(kernel, "warm_up", None)
-    if params.time_budget and callable(warm):
-        # fit_to_time probes this machine's speed: compile first, or the probe times numba
-        say("preparing the render kernels (compiled once after an install)...")
-        say(f"kernels: {warm().describe()}")
     scene, s, plan = prepare(kernel, source, params, fs, workers)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -92,9 +91,15 @@ def render_local(
     stop = threading.Event()
     from mltfarm.worker.agent import WorkerAgent  # the local farm runs the same worker code
 
+    first_ready = threading.Event()
+    compiled: list[bool] = []
+
     def ready(slot: int, what: str) -> None:
         if slot == 0:
             say(f"kernels: {what}")
+        if not first_ready.is_set():
+            compiled.append(what.startswith("compiled"))
+            first_ready.set()
 
     agent = WorkerAgent(backend, fs, procs=workers or os.cpu_count() or 1, worker_id="local",
                         on_ready=ready)  # fmt: skip
@@ -103,6 +108,20 @@ def render_local(
         storage = Storage(tmp)
         storage.save_scene(scene)
         job, plan_rec = make_job(scene, s, plan, params, 5, scene_label(source))
+        if params.time_budget:
+            say("preparing the render kernels (compiled once after an install)...")
+            agent.start()
+            t_warm = time.monotonic()
+            while not first_ready.wait(0.2):
+                if (
+                    not agent.alive()
+                    or time.monotonic() - t_warm > fs.kernel_warmup_timeout_seconds
+                ):
+                    raise RuntimeError("no local worker got its render kernels ready")
+            if compiled and compiled[0]:
+                say(f"the {params.time_budget:g} s time budget starts now, after the compile")
+                t0_wall = time.time()
+            job.deadline = t0_wall + params.time_budget - fs.finish_margin(params.time_budget)
         backend.create_job(job, plan_rec)
         sched = Scheduler(backend, fs)
         merger = Merger(backend, fs, kernel)
@@ -110,9 +129,9 @@ def render_local(
             th = threading.Thread(target=target, args=(stop,), daemon=True)
             th.start()
             threads.append(th)
-        if not (params.time_budget and callable(warm)):
+        if not params.time_budget:
             say("preparing the render kernels (compiled once after an install)...")
-        agent.start()
+            agent.start()
         while True:
             j = backend.get_job(job.id)
             assert j is not None

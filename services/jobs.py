@@ -335,4 +335,9 @@ def make_job(scene, s, plan, params: RenderParams, priority: int, name: str) -> 
         width=w,
         height=h,
     )
-    return job, {"bootstrap_ranges": ranges, "n_units": int(plan.n_units), "unit_cost": costs}
+    rec: dict[str, Any] = {"bootstrap_ranges": ranges, "n_units": int(plan.n_units),
+                           "unit_cost": costs}  # fmt: skip
+    order = getattr(plan, "order", None)
+    if order is not None:
+        rec["order"] = [int(i) for i in order]
+    return job, rec

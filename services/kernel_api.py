@@ -19,6 +19,7 @@ class Kernel(Protocol):
     BootstrapPart: Any
     Normalization: Any  # .b, and whatever the kernel's units need
     UnitResult: Any  # .film (float64 sums), .counts
+    Budget: Any  # Budget(start, deadline): unix seconds; a unit stops at the deadline
 
     def load_job_scene(self, source: str | Path) -> Any: ...
 
@@ -28,7 +29,10 @@ class Kernel(Protocol):
 
     def finish_bootstrap(self, scene: Any, s: Any, parts: list[Any]) -> Any: ...
 
-    def run_unit(self, scene: Any, s: Any, unit: int, norm: Any) -> Any: ...
+    def run_unit(self, scene: Any, s: Any, unit: int, norm: Any, budget: Any = None) -> Any: ...
+
+    # settings for a time budget given without an amount of work (the deadline ends it)
+    def for_time_budget(self, scene: Any, s: Any) -> Any: ...
 
     def merge_films(self, results: list[Any]) -> Any: ...
 
@@ -38,7 +42,7 @@ class Kernel(Protocol):
 
 # The names above, for the runtime check of a kernel module (tests/test_layers.py).
 KERNEL_NAMES = (
-    "RenderSettings", "Plan", "BootstrapPart", "Normalization", "UnitResult",
+    "RenderSettings", "Plan", "BootstrapPart", "Normalization", "UnitResult", "Budget",
     "load_job_scene", "plan", "run_bootstrap", "finish_bootstrap", "run_unit",
-    "merge_films", "assemble",
+    "for_time_budget", "merge_films", "assemble",
 )  # fmt: skip

@@ -42,10 +42,10 @@ class Scheduler:
             return
         now = time.time()
         if job.state == JobState.QUEUED:
-            deadline = job.settings.get("time_budget")
+            budget = job.settings.get("time_budget")
             fields = {"started_at": now}
-            if deadline:
-                fields["deadline"] = now + float(deadline)
+            if budget and not job.deadline:  # the local farm sets its own, from its start
+                fields["deadline"] = now + float(budget) - self.settings.finish_margin(budget)
             if job.n_bootstrap:
                 b.enqueue(job_id, "b", list(range(job.n_bootstrap)), [1.0] * job.n_bootstrap)
                 b.transition(job_id, (JobState.QUEUED,), JobState.BOOTSTRAPPING, fields)
@@ -85,7 +85,10 @@ class Scheduler:
         costs = list(plan.get("unit_cost") or [1.0] * job.n_units)
         if len(costs) != job.n_units:
             costs = [1.0] * job.n_units
-        self.backend.enqueue(job.id, "u", list(range(job.n_units)), costs)
+        order = list(plan.get("order") or range(job.n_units))
+        if sorted(order) != list(range(job.n_units)):
+            order = list(range(job.n_units))
+        self.backend.enqueue(job.id, "u", order, [costs[i] for i in order])
 
     def _check_banned(self, job: Job) -> None:
         """Fail a job that no live worker may run any more (all of them failed on it)."""

@@ -53,6 +53,8 @@ class FarmSettings(BaseSettings):
 
     # scheduler
     tick_seconds: float = Field(0.5, gt=0.0)
+    # of a job's time budget, kept after its units stop for the last merge and the EXR
+    budget_finish_seconds: float = Field(1.0, ge=0.0)
 
     # supervision (farm up): restart backoff, and when a component counts as crash-looping
     restart_backoff_seconds: float = Field(0.5, gt=0.0, le=60.0)
@@ -75,6 +77,11 @@ class FarmSettings(BaseSettings):
     max_bundle_uncompressed: int = Field(1024 * 2**20, ge=1024)
     max_bundle_members: int = Field(2000, ge=1)
     max_inline_scene_bytes: int = Field(64 * 2**20, ge=1024)
+
+    def finish_margin(self, time_budget: float) -> float:
+        """Seconds before the end of a time budget at which its units stop: room for the
+        last merge and the EXR (at most 3 % of the budget)."""
+        return min(self.budget_finish_seconds, 0.03 * float(time_budget))
 
     @model_validator(mode="after")
     def _heartbeat(self) -> FarmSettings:

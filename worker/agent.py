@@ -218,6 +218,8 @@ class WorkerAgent:
             req.update(op="normalize", parts=parts)
         else:
             req.update(op="unit", unit=t.index, norm=job.norm or None)
+            if job.deadline:  # a time budget: the unit stops at the deadline
+                req["budget"] = [float(job.started_at or job.created_at), float(job.deadline)]
         return req
 
     def _fenced(self, t: ClaimedTask, call: str, out: Outcome | None) -> None:

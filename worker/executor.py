@@ -80,7 +80,8 @@ class TaskRunner:
                 norm = None
                 if req.get("norm"):
                     norm = k.Normalization.from_bytes(self.storage.read_bytes(req["norm"]))
-                r = k.run_unit(scene, s, int(req["unit"]), norm)
+                budget = k.Budget(*req["budget"]) if req.get("budget") else None
+                r = k.run_unit(scene, s, int(req["unit"]), norm, budget)
                 data = r.to_bytes()
                 counts = {str(n): float(v) for n, v in dict(r.counts).items()}
             else:

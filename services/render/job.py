@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import time
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -82,6 +83,7 @@ class Plan:
     bootstrap_ranges: list[tuple[int, int]]
     n_units: int
     unit_cost: list[float]
+    order: list[int] | None = None  # the units' dispatch order; None: 0 .. n_units - 1
 
 
 class Record:
@@ -170,7 +172,37 @@ def unit_rng(seed: int, kind: int, index: int) -> np.random.Generator:
     return np.random.Generator(np.random.Philox(np.random.SeedSequence([seed, kind, index])))
 
 
-def samples_per_unit(total: int) -> int:
-    """Samples per pt/bdpt unit: at least 8 units for parallelism, at most ~4M samples."""
-    per = max(math.ceil(total / 8), 1 << 14)
-    return min(per, MAX_SAMPLES_PER_UNIT)
+def samples_per_unit(total: int, n_pix: int) -> int:
+    """Samples per pt/bdpt unit: at least 8 units for parallelism, at most ~4M samples,
+    and whole passes over the pixels (a multiple of n_pix) once a unit holds one, so
+    that dropping or cutting units at a deadline leaves every pixel the same count."""
+    per = min(max(math.ceil(total / 8), 1 << 14), MAX_SAMPLES_PER_UNIT)
+    return per if per < n_pix else n_pix * max(1, per // n_pix)
+
+
+# With a time budget and no amount of work given, the plan holds more work than any farm
+# finishes (at OPEN_RATE samples or mutations per second, in at most OPEN_UNITS units)
+# and the deadline ends the render: neither a slow probe nor a fast farm can stretch or
+# shorten it. Units past what the farm reached are dropped; see Budget.
+OPEN_RATE = 2.0e8
+OPEN_UNITS = 4096
+
+
+@dataclass(frozen=True)
+class Budget:
+    """A unit's view of its job's time budget: unix seconds when the job started and
+    when its units must stop (the job's deadline, less the time kept for the merge).
+
+    A unit checks :meth:`over` between passes (pt, bdpt) or lockstep mutations (chains)
+    and returns the work it did, which the image is normalized by. Unit 0 always does
+    its first pass or mutation, so a job never ends with no work at all."""
+
+    start: float
+    deadline: float
+
+    def over(self, now: float | None = None) -> bool:
+        return (time.time() if now is None else now) >= self.deadline
+
+    def share(self, fraction: float) -> Budget:
+        """The budget that ends after ``fraction`` of this one (separate direct light)."""
+        return Budget(self.start, self.start + fraction * (self.deadline - self.start))

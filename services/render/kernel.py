@@ -22,6 +22,7 @@ from .integrators.common import SceneContext
 from .job import (
     MAX_SAMPLES_PER_UNIT,
     BootstrapPart,
+    Budget,
     NoLightError,
     Normalization,
     Plan,
@@ -34,9 +35,10 @@ from .job import (
 from .scene.compiled import CompiledScene
 
 __all__ = [
-    "MAX_SAMPLES_PER_UNIT", "BootstrapPart", "NoLightError", "Normalization", "Plan",
-    "Record", "RenderSettings", "UnitResult", "UnsupportedError", "assemble", "context",
-    "finish_bootstrap", "fit_to_time", "load_job_scene", "merge_films", "plan",
+    "MAX_SAMPLES_PER_UNIT", "BootstrapPart", "Budget", "NoLightError", "Normalization",
+    "Plan", "Record", "RenderSettings", "UnitResult", "UnsupportedError", "assemble",
+    "context", "finish_bootstrap", "fit_to_time", "for_time_budget", "load_job_scene",
+    "merge_films", "plan",
     "run_bootstrap", "run_unit", "timing_summary", "unit_rng", "warm_up",
 ]  # fmt: skip
 
@@ -78,6 +80,16 @@ def plan(scene: CompiledScene, s: RenderSettings) -> Plan:
     return integrators.get(s.integrator).plan(scene, s)
 
 
+def for_time_budget(scene: CompiledScene, s: RenderSettings) -> RenderSettings:
+    """For a time budget given without spp or mpp: settings with more work than any farm
+    finishes in it, so that the deadline, not a guess of this machine's speed, ends the
+    render (each unit stops there and reports the work it did)."""
+    if not s.time_budget:
+        raise ValueError("for_time_budget needs settings with a time_budget")
+    check_supported(scene, s)
+    return integrators.get(s.integrator).for_time_budget(scene, s)
+
+
 def run_bootstrap(scene: CompiledScene, s: RenderSettings, start: int, stop: int) -> BootstrapPart:
     return integrators.get(s.integrator).run_bootstrap(context(scene, s), s, start, stop)
 
@@ -89,12 +101,17 @@ def finish_bootstrap(
 
 
 def run_unit(
-    scene: CompiledScene, s: RenderSettings, unit: int, norm: Normalization | None
+    scene: CompiledScene,
+    s: RenderSettings,
+    unit: int,
+    norm: Normalization | None,
+    budget: Budget | None = None,
 ) -> UnitResult:
+    """Unit ``unit``'s film and counts; with a budget, the part done by its deadline."""
     ctx = context(scene, s)
     accel = ctx.accel
     rays0, emb0, t0 = accel.rays, accel.embree_seconds, time.perf_counter()
-    film, counts = integrators.get(s.integrator).run_unit(ctx, s, unit, norm)
+    film, counts = integrators.get(s.integrator).run_unit(ctx, s, unit, norm, budget)
     counts["rays"] = accel.rays - rays0
     counts["embree_seconds"] = accel.embree_seconds - emb0
     counts["seconds"] = time.perf_counter() - t0

@@ -23,6 +23,7 @@ import numpy as np
 # settings and encodes results exactly as with the real kernel (a copy here had drifted:
 # chains defaulted to 256).
 from mltfarm.services.render.kernel import (  # noqa: F401 (kernel API)
+    Budget,
     Plan,
     RenderSettings,
     UnitResult,
@@ -142,21 +143,34 @@ def finish_bootstrap(scene, s, parts):
     return Normalization(float(w.mean()))
 
 
-def run_unit(scene, s, unit, norm):
+def for_time_budget(scene, s: RenderSettings) -> RenderSettings:
+    import dataclasses
+
+    return dataclasses.replace(s, spp=4 * 64, mpp=4.0 * 64)  # 64 units
+
+
+def run_unit(scene, s, unit, norm, budget=None):
+    """With a budget, a unit's work (its sleep) ends at the deadline; a unit other than
+    0 that starts after it does nothing, as the real kernel's units do."""
     delay = DELAY.get(scene.name, float(os.environ.get("MLTFARM_FAKE_UNIT_SECONDS", "0") or 0))
     if os.environ.get("MLTFARM_FAKE_FAIL_UNIT") == str(unit):
         raise RuntimeError(f"unit {unit} always fails")
     if scene.name == "crash":
         os._exit(3)
     t0 = time.perf_counter()
+    work = 4.0
+    if budget is not None:
+        if budget.over() and unit:
+            work, delay = 0.0, 0.0
+        delay = max(0.0, min(delay, budget.deadline - time.time()))
     if delay:
         time.sleep(delay)
     w, h = _wh(scene, s)
-    film = _rng(scene, s, "unit", unit).random((h, w, 3)) * (norm.b if norm else 1.0)
+    film = _rng(scene, s, "unit", unit).random((h, w, 3)) * (norm.b if norm else 1.0) * work
     mlt = s.integrator in ("pssmlt", "mmlt", "mlt")
     counts = {
-        "samples": 0 if mlt else 4 * w * h,
-        "mutations": 4 * w * h if mlt else 0,
+        "samples": 0 if mlt else work * w * h,
+        "mutations": work * w * h if mlt else 0,
         "accepted": w * h,
         "nonfinite": 0,
         "rays": 8 * w * h,

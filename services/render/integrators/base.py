@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 if TYPE_CHECKING:
-    from ..job import BootstrapPart, Normalization, Plan, RenderSettings, UnitResult
+    from ..job import BootstrapPart, Budget, Normalization, Plan, RenderSettings, UnitResult
     from ..scene.compiled import CompiledScene
     from .common import SceneContext
 
@@ -50,7 +50,13 @@ class Integrator(Protocol):
                          parts: list[BootstrapPart]) -> Normalization | None: ...  # fmt: skip
 
     def run_unit(self, ctx: SceneContext, s: RenderSettings, unit: int,
-                 norm: Normalization | None) -> tuple[Film, Counts]: ...  # fmt: skip
+                 norm: Normalization | None, budget: Budget | None = None
+                 ) -> tuple[Film, Counts]: ...  # fmt: skip
+
+    def for_time_budget(self, scene: CompiledScene, s: RenderSettings) -> RenderSettings:
+        """Settings that hold more work than any farm finishes in ``s.time_budget``, for
+        a budget given without an amount of work: its deadline ends the render."""
+        ...
 
     def image(self, scene: CompiledScene, s: RenderSettings, total: UnitResult,
               norm: Normalization | None) -> np.ndarray: ...  # fmt: skip

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ..job import BootstrapPart, Normalization, Plan, RenderSettings, UnitResult
+from ..job import OPEN_RATE, BootstrapPart, Budget, Normalization, Plan, RenderSettings, UnitResult
 from ..scene.compiled import CompiledScene
 from . import mlt_common
 from .base import Counts, Traits
@@ -35,10 +35,20 @@ class MetropolisIntegrator:
         return mlt_common.finish_bootstrap(scene, s, parts)
 
     def run_unit(self, ctx: SceneContext, s: RenderSettings, unit: int,
-                 norm: Normalization | None) -> tuple[np.ndarray, Counts]:  # fmt: skip
+                 norm: Normalization | None, budget: Budget | None = None
+                 ) -> tuple[np.ndarray, Counts]:  # fmt: skip
         if norm is None:
             raise ValueError(f"{self.name} needs the bootstrap normalization")
-        return mlt_common.run_unit(ctx, s, unit, norm)
+        return mlt_common.run_unit(ctx, s, unit, norm, budget)
+
+    def for_time_budget(self, scene: CompiledScene, s: RenderSettings) -> RenderSettings:
+        # Enough chain units for every slot of a large farm (units nobody reached by
+        # the deadline are dropped; chains are dealt to units in a random order, so
+        # that drops no region or path length), each with more mutations than it makes.
+        w, h, _ = s.resolved(scene)
+        assert s.time_budget is not None
+        chains = max(s.n_chains, OPEN_CHAIN_UNITS * self.traits.chains_per_unit)
+        return dataclasses.replace(s, chains=chains, mpp=OPEN_RATE * s.time_budget / (w * h))
 
     def image(self, scene: CompiledScene, s: RenderSettings, total: UnitResult,
               norm: Normalization | None) -> np.ndarray:  # fmt: skip
@@ -65,6 +75,8 @@ class MetropolisIntegrator:
     def report(self, ctx: SceneContext) -> dict[str, Any] | None:
         return {"skipped": skip_report(ctx)}
 
+
+OPEN_CHAIN_UNITS = 32
 
 PSSMLT = MetropolisIntegrator("pssmlt", Traits(metropolis=True))
 MMLT = MetropolisIntegrator("mmlt", Traits(metropolis=True, multiplexed=True, per_length_b=True))

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from ..film import Film
+from ..job import Budget
 from . import mlt_mutations as mm
 from . import mlt_perturb as mp
 from .common import SceneContext
@@ -153,7 +154,7 @@ def _rows_measure(m: Measure, idx: np.ndarray) -> Measure:
                                                    "spec", "refl", "lobe", "scale")))  # fmt: skip
 
 
-def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
+def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any, budget: Budget | None = None
              ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
     from .mlt_common import chains_per_unit, mutations_per_chain
 
@@ -162,15 +163,18 @@ def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
     chains = np.arange(unit * cpu, min((unit + 1) * cpu, s.chains))
     film = Film(w, h)
     stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains],
-                       mutations_per_chain(s, w * h), film, M)  # fmt: skip
+                       mutations_per_chain(s, w * h), film, M, budget=budget,
+                       first=unit == 0)  # fmt: skip
     stats["nonfinite"] += film.nonfinite
     return film.data, stats
 
 
 def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
                n_mutations: int, film: Film, M: int, final: dict[str, Any] | None = None,
-               start_paths: Paths | None = None) -> dict[str, float]:  # fmt: skip
-    """Advance path-space chains (n,) in lockstep, splatting into film.
+               start_paths: Paths | None = None, budget: Budget | None = None,
+               first: bool = True) -> dict[str, float]:  # fmt: skip
+    """Advance path-space chains (n,) in lockstep, splatting into film, until the
+    budget's deadline if there is one (after one mutation if ``first``).
 
     ``final``, if given, receives the last state ("X": Paths, "m": Measure);
     ``start_paths`` (tests) replaces the bootstrap's start paths."""
@@ -204,6 +208,8 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
 
     min_vertices = min_edges(s, ctx.scene)  # a path of L vertices has L - 1 edges
     for step in range(n_mutations):
+        if budget is not None and budget.over() and not (first and step == 0):
+            break
         u = uniforms(keys, step, D)
         if app_x is not None:
             px = selection_probs(probs, app_x)

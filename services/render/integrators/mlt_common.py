@@ -22,7 +22,16 @@ import numpy as np
 
 from ..film import Film
 from ..frame import LUMINANCE
-from ..job import RNG_DIRECT, RNG_PROBE, BootstrapPart, NoLightError, Normalization, Plan, unit_rng
+from ..job import (
+    RNG_DIRECT,
+    RNG_PROBE,
+    BootstrapPart,
+    Budget,
+    NoLightError,
+    Normalization,
+    Plan,
+    unit_rng,
+)
 from ..sampling import AliasTable
 from ..scene.compiled import LIGHT_POINT, LIGHT_SPOT
 from . import mmlt, pssmlt
@@ -64,11 +73,15 @@ def plan(scene: Any, s: Any) -> Plan:
     per_chain = mutations_per_chain(s, w * h)
     per_unit = [min(cpu, s.chains - u * cpu) for u in range(n_units)]
     cost = [float(c * per_chain) for c in per_unit]
-    if separate_direct(s, scene):  # direct-lighting units follow the chain units
-        total = direct_spp(s) * w * h
-        cost += [float(min(DIRECT_UNIT_SAMPLES, total - a))
-                 for a in range(0, total, DIRECT_UNIT_SAMPLES)]  # fmt: skip
-    return Plan(ranges, len(cost), cost)
+    if not separate_direct(s, scene):
+        return Plan(ranges, n_units, cost)
+    # direct-lighting units follow the chain units, but are dispatched first: they are
+    # short, and a deadline then cuts the chains, never the direct light
+    total = direct_spp(s) * w * h
+    per = direct_unit_samples(w * h)
+    cost += [float(min(per, total - a)) for a in range(0, total, per)]
+    order = [*range(n_units, len(cost)), *range(n_units)]
+    return Plan(ranges, len(cost), cost, order)
 
 
 def separate_direct(s: Any, scene: Any) -> bool:
@@ -413,18 +426,18 @@ def normalization_se(est: np.ndarray, bucket: np.ndarray, M: int, first: int = 0
     return math.sqrt(var)
 
 
-def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
+def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any, budget: Budget | None = None
              ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
-    """Run chains [unit * chains_per_unit(s), ...) for all their mutations; units past
-    the chains' are separate direct-lighting units."""
+    """Run chains [unit * chains_per_unit(s), ...) for all their mutations, or until the
+    budget's deadline; units past the chains' are separate direct-lighting units."""
     n_chain_units = math.ceil(s.chains / chains_per_unit(s))
     if unit >= n_chain_units:
-        return _two_part(run_direct_unit(ctx, s, unit - n_chain_units), 1)
+        return _two_part(run_direct_unit(ctx, s, unit - n_chain_units, budget), 1)
     if traits(s).path_space:
         from . import mlt
 
         part = 0 if separate_direct(s, ctx.scene) else None
-        return _two_part(mlt.run_unit(ctx, s, unit, norm), part)
+        return _two_part(mlt.run_unit(ctx, s, unit, norm, budget), part)
     contrib, dims = _chain(s)
     w, h, M = s.resolved(ctx.scene)
     cpu = chains_per_unit(s)
@@ -435,7 +448,8 @@ def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
     stats = run_chains(ctx, s, chains, np.asarray(norm.chain_start)[chains], depth,
                        mutations_per_chain(s, w * h), film, contrib, dims(M), M,
                        b=chain_b(norm, depth, traits(s).per_length_b),
-                       gain=gain[chains] if gain.size else 1.0)  # fmt: skip
+                       gain=gain[chains] if gain.size else 1.0,
+                       budget=budget, first=unit == 0)  # fmt: skip
     stats["nonfinite"] += film.nonfinite
     return _two_part((film.data, stats), 0 if separate_direct(s, ctx.scene) else None)
 
@@ -454,17 +468,30 @@ def _two_part(result: tuple[np.ndarray, dict[str, float]], part: int | None
     return out, counts
 
 
-def run_direct_unit(ctx: SceneContext, s: Any, k: int) -> tuple[np.ndarray, dict[str, float]]:
-    """Samples [k * DIRECT_UNIT_SAMPLES, ...) of the direct-lighting path tracer
+def direct_unit_samples(n_pix: int) -> int:
+    """Samples per direct-lighting unit: DIRECT_UNIT_SAMPLES, in whole passes over the
+    pixels once that holds one (a deadline then cuts no pixel short)."""
+    if n_pix > DIRECT_UNIT_SAMPLES:
+        return DIRECT_UNIT_SAMPLES
+    return n_pix * (DIRECT_UNIT_SAMPLES // n_pix)
+
+
+def run_direct_unit(ctx: SceneContext, s: Any, k: int, budget: Budget | None = None
+                    ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
+    """Samples [k * direct_unit_samples, ...) of the direct-lighting path tracer
     (max depth 2: emitters seen directly and direct lighting, with NEE and MIS)."""
     from . import path as pt
+    from .sampled import trace_passes
 
     w, h, _ = s.resolved(ctx.scene)
     total = direct_spp(s) * w * h
-    begin, end = k * DIRECT_UNIT_SAMPLES, min((k + 1) * DIRECT_UNIT_SAMPLES, total)
+    per = direct_unit_samples(w * h)
+    span = k * per, min((k + 1) * per, total)
     film = Film(w, h)
-    st = pt.render_samples(ctx, film, begin, end, unit_rng(s.seed, RNG_DIRECT, k), 2)
-    counts = {"direct_samples": float(st.samples), "vertices": float(st.vertices),
+    rng = unit_rng(s.seed, RNG_DIRECT, k)
+    samples, vertices = trace_passes(pt.render_samples, ctx, film, span, rng, 2, budget,
+                                     first=k == 0)  # fmt: skip
+    counts = {"direct_samples": float(samples), "vertices": float(vertices),
               "nonfinite": float(film.nonfinite)}  # fmt: skip
     return film.data, counts
 
@@ -500,10 +527,11 @@ def fit_direct(ctx: SceneContext, s: Any, seconds: float, workers: int) -> tuple
 
 def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
                depth: np.ndarray, n_mutations: int, film: Film, contrib: Contribution,
-               D: int, M: int, b: float | np.ndarray = 1.0, gain: float | np.ndarray = 1.0
-               ) -> dict[str, float]:  # fmt: skip
-    """Advance chains (n,) in lockstep for n_mutations each, splatting into film
-    (each chain's splats scaled by its gain, see :func:`chain_starts`).
+               D: int, M: int, b: float | np.ndarray = 1.0, gain: float | np.ndarray = 1.0,
+               budget: Budget | None = None, first: bool = True) -> dict[str, float]:  # fmt: skip
+    """Advance chains (n,) in lockstep for n_mutations each, or until the budget's
+    deadline (after one mutation if ``first``), splatting into film (each chain's
+    splats scaled by its gain, see :func:`chain_starts`).
 
     options["kelemen_weights"] switches to Kelemen et al.'s large-step weighting:
     splats (a + large) / (I(y) + p_large b) and (1 - a) / (I(x) + p_large b),
@@ -522,6 +550,8 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
               "nonfinite": 0.0, "vertices": float(verts),
               "zero_start": float(np.sum(I_x <= 0))}  # fmt: skip
     for step in range(n_mutations):
+        if budget is not None and budget.over() and not (first and step == 0):
+            break
         Y, large, u_acc = propose(X, keys, step, s.p_large, sigma=opts.get("sigma"))
         pix_y, C_y, I_y, verts = contrib(ctx, Y, depth_arg, M)
         bad = ~np.isfinite(I_y)

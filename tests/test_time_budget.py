@@ -1,0 +1,127 @@
+"""Time budgets (issue 13, item 5): a unit stops at its job's deadline and reports the
+work it did, which is what the image is normalized by.
+
+* pt/bdpt units stop between whole passes over the pixels, so a cut unit is exactly a
+  render with fewer samples per pixel (bitwise, for the first pass);
+* chains stop between lockstep mutations, so a cut unit is exactly its chains run for
+  fewer mutations (bitwise);
+* a unit other than the first that starts after the deadline does nothing; the first
+  always does one pass or mutation, so a job always has an image;
+* ``for_time_budget`` plans more work than fits, so the deadline ends the render;
+* separate direct-lighting units are dispatched before the chains.
+
+No test here measures wall time (the benchmark ``python -m mltfarm.bench_farm budget``
+does); the budgets are either over already or far away.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import pytest
+from mltfarm.services.render import kernel
+from mltfarm.services.render.job import Budget
+
+OVER = Budget(start=0.0, deadline=1.0)  # ended in 1970
+FAR = Budget(start=0.0, deadline=time.time() + 10 * 86400.0)
+
+
+def _settings(integrator: str, **kw) -> kernel.RenderSettings:
+    base = {"width": 24, "height": 16, "seed": 3, "time_budget": 30.0}
+    return kernel.RenderSettings(integrator=integrator, **(base | kw))
+
+
+def _norm(scene, s):
+    pl = kernel.plan(scene, s)
+    parts = [kernel.run_bootstrap(scene, s, a, b) for a, b in pl.bootstrap_ranges]
+    return kernel.finish_bootstrap(scene, s, parts)
+
+
+@pytest.mark.parametrize("integrator", ["pt", "bdpt"])
+def test_a_cut_sampled_unit_is_a_render_with_fewer_passes(integrator):
+    scene = kernel.load_job_scene("cornell")
+    s = kernel.for_time_budget(scene, _settings(integrator))
+    n_pix = 24 * 16
+    assert s.spp * n_pix > 100 * kernel.plan(scene, s).n_units  # far more than fits
+    cut = kernel.run_unit(scene, s, 0, None, OVER)
+    assert cut.counts["samples"] == n_pix  # unit 0: its first pass, whole, and no more
+    # the same as a 1-spp render: the same stream, one sample per pixel
+    one = kernel.run_unit(scene, dataclasses.replace(s, spp=1, time_budget=None), 0, None)
+    assert one.counts["samples"] == n_pix
+    np.testing.assert_array_equal(cut.film, one.film)
+    late = kernel.run_unit(scene, s, 1, None, OVER)
+    assert late.counts["samples"] == 0 and not late.film.any()
+
+
+def test_a_sampled_unit_with_time_left_does_whole_passes():
+    scene = kernel.load_job_scene("cornell")
+    s = dataclasses.replace(_settings("pt"), spp=3)  # units of whole passes: 3 in one unit
+    assert kernel.plan(scene, s).n_units == 1
+    r = kernel.run_unit(scene, s, 0, None, FAR)
+    assert r.counts["samples"] == 3 * 24 * 16
+    ref = kernel.run_unit(scene, dataclasses.replace(s, time_budget=None), 0, None)
+    img, meta = kernel.assemble(scene, s, r, None, 1)
+    ref_img, _ = kernel.assemble(scene, s, ref, None, 1)
+    # pass by pass is another order of the same kind of samples: same mean, within noise
+    se = ref_img.std() / np.sqrt(ref_img.size)
+    assert abs(img.mean() - ref_img.mean()) < 6 * se + 1e-12
+    assert meta["samples"] == 3 * 24 * 16
+
+
+@pytest.mark.parametrize("integrator", ["pssmlt", "mmlt", "mlt"])
+def test_a_cut_chain_unit_is_its_chains_for_fewer_mutations(integrator):
+    scene = kernel.load_job_scene("cornell")
+    s = kernel.for_time_budget(scene, _settings(integrator, bootstrap=8192))
+    norm = _norm(scene, s)
+    cut = kernel.run_unit(scene, s, 0, norm, OVER)
+    chains = min(s.n_chains, kernel.integrators.traits(s).chains_per_unit)
+    assert cut.counts["mutations"] == chains  # one lockstep mutation per chain
+    # the same chains run for exactly one mutation each, without a budget
+    one = dataclasses.replace(s, mpp=s.n_chains / (24 * 16), time_budget=None)
+    ref = kernel.run_unit(scene, one, 0, norm)
+    assert ref.counts["mutations"] == chains
+    np.testing.assert_array_equal(cut.film, ref.film)
+    late = kernel.run_unit(scene, s, 1, norm, OVER)
+    assert late.counts["mutations"] == 0 and not np.asarray(late.film).any()
+    img, meta = kernel.assemble(scene, s, kernel.merge_films([cut, late]), norm, 2)
+    assert np.isfinite(img).all() and img.mean() > 0 and meta["mutations"] == chains
+
+
+def test_open_ended_chains_fill_a_large_farm():
+    scene = kernel.load_job_scene("cornell")
+    for name in ("pssmlt", "mmlt", "mlt"):
+        s = kernel.for_time_budget(scene, _settings(name))
+        assert kernel.plan(scene, s).n_units >= 32, name
+        assert np.ceil(s.mpp * 24 * 16 / s.n_chains) > 1e4, name  # mutations per chain
+
+
+def test_direct_light_units_are_dispatched_before_the_chains():
+    scene = kernel.load_job_scene("door")  # a small lamp: separate direct lighting is on
+    s = _settings("mmlt", options={"separate_direct": True, "direct_spp": 2000})
+    pl = kernel.plan(scene, s)
+    n_chain = int(np.ceil(s.n_chains / kernel.integrators.traits(s).chains_per_unit))
+    assert pl.order is not None and sorted(pl.order) == list(range(pl.n_units))
+    assert pl.order[: pl.n_units - n_chain] == list(range(n_chain, pl.n_units))
+    # and each direct unit is whole passes over the pixels (a cut leaves no pixel short)
+    for cost in pl.unit_cost[n_chain:-1]:
+        assert cost % (24 * 16) == 0
+
+
+def test_the_farm_enqueues_units_in_the_plans_order():
+    from mltfarm.services.jobs import JobState, RenderParams, make_job
+    from mltfarm.services.queue.memory import MemoryBackend
+    from mltfarm.services.scheduler import Scheduler
+    from mltfarm.services.settings import FarmSettings
+
+    scene = kernel.load_job_scene("cornell")
+    s = _settings("pt", time_budget=None)
+    pl = kernel.Plan([], 4, [1.0] * 4, order=[2, 0, 3, 1])
+    job, rec = make_job(scene, s, pl, RenderParams(), 5, "cornell")
+    b = MemoryBackend()
+    b.create_job(job, rec)
+    Scheduler(b, FarmSettings()).tick()
+    assert b.get_job(job.id).state == JobState.RENDERING
+    got = [b.claim("w", f"w/{i}", True).tid for i in range(4)]
+    assert got == ["u2", "u0", "u3", "u1"]
