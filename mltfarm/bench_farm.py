@@ -200,10 +200,10 @@ def bench_budget(a) -> dict:
     print(f"\n--time {T:g} s on {a.scene} ({a.width}x{a.height}), 2 worker processes")
     print(f"{'integrator':10s} {'local s':>8s} {'ratio':>6s} {'units':>10s} "
           f"{'farm s':>8s} {'ratio':>6s}")  # fmt: skip
-    for integ, r in rows.items():
-        units = f"{r['local_units'][0]}/{r['local_units'][1]}"
-        print(f"{integ:10s} {r['local_seconds']:8.2f} {r['local_ratio']:6.3f} {units:>10s} "
-              f"{r['farm_seconds']:8.2f} {r['farm_ratio']:6.3f}")  # fmt: skip
+    for integ, row in rows.items():
+        units = f"{row['local_units'][0]}/{row['local_units'][1]}"
+        print(f"{integ:10s} {row['local_seconds']:8.2f} {row['local_ratio']:6.3f} {units:>10s} "
+              f"{row['farm_seconds']:8.2f} {row['farm_ratio']:6.3f}")  # fmt: skip
     return {"seconds": T, "rows": rows, "target": "every ratio within 0.95 .. 1.05"}
 
 
