@@ -47,7 +47,7 @@ class MetropolisIntegrator:
         # that drops no region or path length), each with more mutations than it makes.
         w, h, _ = s.resolved(scene)
         assert s.time_budget is not None
-        chains = max(s.n_chains, OPEN_CHAIN_UNITS * self.traits.chains_per_unit)
+        chains = max(s.n_chains, OPEN_CHAIN_UNITS * mlt_common.chains_per_unit(s))
         return dataclasses.replace(s, chains=chains, mpp=OPEN_RATE * s.time_budget / (w * h))
 
     def image(self, scene: CompiledScene, s: RenderSettings, total: UnitResult,

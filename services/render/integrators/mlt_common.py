@@ -124,8 +124,9 @@ def min_edges(s: Any, scene: Any) -> int:
 def chains_per_unit(s: Any) -> int:
     """Chains advanced in lockstep by one render unit. An mlt step traces ~2.4 rays per
     chain, so at 1024 lanes it is numpy's per-call overhead (Embree ~2 % of the time):
-    pool, one core, 1024 / 4096 / 8192 lanes ran 27k / 48k / 49k mutations/s."""
-    return traits(s).chains_per_unit
+    pool, one core, 1024 / 4096 / 8192 lanes ran 27k / 48k / 49k mutations/s.
+    options["chains_per_unit"] overrides it (python -m mltfarm.services.bench.width)."""
+    return int((s.options or {}).get("chains_per_unit", traits(s).chains_per_unit))
 
 
 def mutations_per_chain(s: Any, n_pixels: int) -> int:
