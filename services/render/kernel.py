@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import integrators, jit
+from . import analysis, integrators, jit
 from .accel import ACCEL_CACHE
 from .integrators import path as pt
 from .integrators.common import SceneContext
@@ -165,7 +165,9 @@ def assemble(
     }
     if norm is not None:
         meta["b"] = norm.b
-    meta.update(integrator.report(context(scene, s)) or {})
+    ctx = context(scene, s)
+    meta.update(integrator.report(ctx) or {})
+    meta.update(analysis.report(ctx))
     return img.astype(np.float32), meta
 
 
