@@ -25,6 +25,13 @@ CHUNK = 1 << 20
 # One thread per call: the callers (merger prefetch, workers) run in parallel already, and
 # Blosc's own threads slowed decompression 2-4x on a busy 2-core machine.
 blosc2.set_nthreads(1)
+# ... but without the GIL (Blosc keeps it by default): the merger's read-ahead threads then
+# decompress while its main thread folds and the other thread parses a reply. Chunks are
+# 1 MiB, so releasing it costs nothing measurable.
+blosc2.set_releasegil(True)
+# Replies of 1 MiB chunks are read in pieces this large (redis-py's default is 64 KiB: 16x
+# the recv calls and parser feeds per chunk).
+READ_SIZE = 1 << 20
 RAW_SUFFIXES = (".exr", ".png")  # already compressed
 
 
@@ -39,6 +46,7 @@ class Blobs(Protocol):
     def get_stamped(self, name: str) -> tuple[bytes, str]: ...
     def exists(self, name: str) -> bool: ...
     def delete(self, name: str) -> None: ...
+    def delete_many(self, names: list[str]) -> None: ...
     def delete_tree(self, prefix: str) -> None: ...
     def local_path(self, name: str) -> Path | None: ...
     def spec(self) -> dict[str, Any]: ...
@@ -117,6 +125,10 @@ class FileBlobs:
         if name:
             self.path(name).unlink(missing_ok=True)
 
+    def delete_many(self, names: list[str]) -> None:
+        for name in names:
+            self.delete(name)
+
     def delete_tree(self, prefix: str) -> None:
         shutil.rmtree(self.path(prefix), ignore_errors=True)
 
@@ -184,7 +196,7 @@ class RedisBlobs:
         if self._r is None:
             from .queue.redis_backend import connect
 
-            r = connect(self.url, self.cluster, decode=False)
+            r = connect(self.url, self.cluster, decode=False, read_size=READ_SIZE)
             self._commit = r.register_script(_COMMIT)
             self._r = r
         return self._r
@@ -239,6 +251,17 @@ class RedisBlobs:
             p = self.r.pipeline(transaction=True)
             p.delete(self.key(name))
             p.srem(self.index(name), name)
+            p.execute()
+
+    def delete_many(self, names: list[str]) -> None:
+        """Several values in one round trip (the merger drops the units a checkpoint
+        covers). Per value, as :meth:`delete`: the value first, then its index entry."""
+        names = [n for n in names if n]
+        for i in range(0, len(names), 256):
+            p = self.r.pipeline(transaction=False)
+            for n in names[i : i + 256]:
+                p.delete(self.key(n))
+                p.srem(self.index(n), n)
             p.execute()
 
     def delete_tree(self, prefix: str) -> None:

@@ -32,7 +32,7 @@ import numpy as np
 
 from .jobs import JobState
 from .kernel_api import Kernel
-from .prefetch import Prefetcher
+from .prefetch import Prefetcher, reuse_freed_buffers
 from .queue.base import TRANSIENT, Backend
 from .settings import FarmSettings, load_kernel
 from .storage import Storage
@@ -59,6 +59,7 @@ class JobMerge:
     paths: dict[int, str] = field(default_factory=dict)  # results seen but not read yet
     dirty: bool = False
     ckpt_k: int = 0
+    unsaved_bytes: int = 0  # of the units folded since the checkpoint (still in the store)
     last_preview: float = 0.0
     last_ckpt: float = 0.0
     # how often each unit was added into the canonical sum (checkpointed with it): the
@@ -220,6 +221,7 @@ class Merger:
         js.prefix = self.fold(js.prefix, r)
         js.folds[idx] += 1
         js.prefix_k += 1
+        js.unsaved_bytes += r.film.nbytes
 
     def _advance(self, js: JobMerge) -> None:
         while js.prefix_k in js.seen:
@@ -243,11 +245,17 @@ class Merger:
         data = head + js.prefix.to_bytes()
         self.storage.write_bytes(self.storage.checkpoint_rel(js.job_id), data, fsync=True)
         if not self.settings.keep_unit_results:
-            for i in range(js.ckpt_k, js.prefix_k):
-                path = self.backend.task_info(js.job_id, f"u{i}").get("result", "")
-                self.storage.delete(path)
+            tids = [f"u{i}" for i in range(js.ckpt_k, js.prefix_k)]
+            infos = self.backend.task_infos(js.job_id, tids)
+            self.storage.delete_many([t.get("result", "") for t in infos])
         js.ckpt_k = js.prefix_k
+        js.unsaved_bytes = 0
         js.last_ckpt = time.monotonic()
+
+    def _checkpoint_due(self, js: JobMerge) -> bool:
+        """Enough folded results wait in the store for a checkpoint to free them."""
+        limit = self.settings.checkpoint_bytes
+        return bool(limit) and not self.settings.keep_unit_results and js.unsaved_bytes >= limit
 
     def preview(self, js: JobMerge, final=None) -> None:
         """The preview: the canonical prefix plus the early units held in memory."""
@@ -385,9 +393,13 @@ class Merger:
                 log.exception("merger: event %s failed", ev)
                 self._drop(ev.get("job", ""))  # rebuilt from the store next time
         self.backend.ack_events("merger", [eid for eid, _ in events])
+        for js in list(self.jobs.values()):
+            if self._checkpoint_due(js):
+                self.checkpoint(js)
         return len(events)
 
     def run(self, stop: threading.Event) -> None:
+        reuse_freed_buffers()  # the merger process reads a film per result
         ttl = int(self.settings.lease_seconds * 1000)
         block_ms = max(1, int(min(self.settings.tick_seconds, 1.0) * 1000))
         last_tick, have_lock = 0.0, False

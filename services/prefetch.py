@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import ctypes
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
@@ -33,3 +34,21 @@ class Prefetcher:
     def close(self) -> None:
         self.forget()
         self.pool.shutdown(wait=False, cancel_futures=True)
+
+
+def reuse_freed_buffers() -> None:
+    """Let this process reuse the memory of freed films (glibc malloc; elsewhere a no-op).
+
+    By default glibc gives each ~10 MB buffer (a film, its compressed chunks) its own
+    mmap and unmaps it when freed, so every film read faults ~2,400 fresh zeroed pages in
+    (costly in a VM). With buffers up to 32 MiB from the heap, and up to 128 MiB of free
+    heap kept, the merger's read path faulted 15-40 pages per film instead of 400-650,
+    and used a quarter less CPU (in-process read-ahead bench, 800x500 films). Memory
+    stays bounded: what is kept is reused by the next films."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    mallopt(m_mmap_threshold, 32 << 20)
+    mallopt(m_trim_threshold, 128 << 20)

@@ -36,6 +36,9 @@ One job (slot of ``{<id>}``)
       units whose result was accepted (at most once: the attempt must match).
   ``ns:job:{<id>}:wfail`` (hash)   worker id -> failures of that worker on this job; a
       worker with ``ban_after_failures`` or more is kept away from the job.
+  ``ns:job:{<id>}:claims`` (hash)   consumer (worker slot) -> ``<nonce>|<tid>|<attempt>``
+      of its last claim in this job: a claim sent again with the same nonce (its reply
+      was lost) gets that task back instead of taking a second one.
   ``ns:blob:{<id>}:<name>`` (hash), ``ns:blob:{<id>}:index`` (set)   the result store's
       data of the job when it goes through Redis (see :mod:`mltfarm.services.storage`).
 
@@ -113,6 +116,9 @@ class Keys:
     def wfail(self, job_id: str) -> str:
         return self.job(job_id) + ":wfail"
 
+    def claims(self, job_id: str) -> str:
+        return self.job(job_id) + ":claims"
+
     def job_keys(self, job_id: str) -> list[str]:
         """The KEYS of every job script, in the order the Lua prelude names them."""
         return [
@@ -123,6 +129,7 @@ class Keys:
             self.done(job_id, "b"),
             self.done(job_id, "u"),
             self.wfail(job_id),
+            self.claims(job_id),
         ]
 
     def blob(self, job_id: str, name: str) -> str:

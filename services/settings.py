@@ -48,6 +48,11 @@ class FarmSettings(BaseSettings):
     # merger
     preview_interval_seconds: float = Field(2.0, ge=0.0)
     checkpoint_interval_seconds: float = Field(5.0, ge=0.0)
+    # ... and sooner once the unit results folded since the last one reach this many bytes:
+    # a folded result stays in the result store until a checkpoint covers it, so this
+    # bounds what a fast farm keeps there (Redis memory) at about one checkpoint written
+    # per this many bytes read. 0: by time only.
+    checkpoint_bytes: int = Field(128 * 2**20, ge=0)
     keep_unit_results: bool = False
     merge_cache_bytes: int = Field(512 * 2**20, ge=0)
 

@@ -79,6 +79,9 @@ class Storage:
     def delete(self, rel: str) -> None:
         self.blobs.delete(rel)
 
+    def delete_many(self, rels: list[str]) -> None:
+        self.blobs.delete_many(rels)
+
     def local_path(self, rel: str) -> Path | None:
         """A file to serve ``rel`` from, if the store has one (else read its bytes)."""
         return self.blobs.local_path(rel) if rel else None

@@ -208,6 +208,9 @@ class MemoryBackend:
             t = self.tasks.get((job_id, tid))
             return {k: str(v) for k, v in t.items() if k != "lease_until"} if t else {}
 
+    def task_infos(self, job_id: str, tids: list[str]) -> list[dict[str, str]]:
+        return [self.task_info(job_id, tid) for tid in tids]
+
     def done_indices(self, job_id: str, kind: str) -> list[int]:
         with self._lock:
             return sorted(self.done.get((job_id, kind), set()))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import secrets
 import time
 from typing import Any
 
@@ -32,14 +33,15 @@ _ACTIVE_STATES = ("bootstrapping", "rendering")
 log = logging.getLogger("mltfarm.queue")
 
 
-def connect(url: str, cluster: bool | None = None, decode: bool = True) -> Any:
+def connect(url: str, cluster: bool | None = None, decode: bool = True,
+            read_size: int = 65536) -> Any:  # fmt: skip
     """A client for ``url``: a RedisCluster when the server is a cluster node (None: ask
-    the server), else a plain one."""
+    the server), else a plain one. ``read_size``: bytes per socket read (large values)."""
     # A read that hangs (a host cut off the network) fails after 30 s instead of blocking a
     # worker forever; the blocking reads the farm makes wait at most a few seconds.
     kw: dict[str, Any] = dict(
         decode_responses=decode, socket_connect_timeout=5, socket_timeout=30,
-        socket_keepalive=True,
+        socket_keepalive=True, socket_read_size=read_size,
     )  # fmt: skip
     if cluster is None:
         probe = redis.Redis.from_url(url, **kw)
@@ -69,6 +71,8 @@ class RedisBackend:
         self._groups_ready = False
         self._read_pending: set[tuple[str, str]] = set()
         self._waitaof: bool | None = None
+        # consumer -> (job id, nonce) of a claim that raised instead of answering
+        self._unanswered: dict[str, tuple[str, str]] = {}
 
     # -- plumbing ----------------------------------------------------------------------------
     @property
@@ -271,12 +275,14 @@ class RedisBackend:
         return total
 
     def task_info(self, job_id: str, tid: str) -> dict[str, str]:
-        v = self.r.hget(self.k.tasks(job_id), tid)
-        if not v:
-            return {}
-        t = json.loads(v)
-        t.setdefault("kind", tid[0])
-        return {k: str(x) for k, x in t.items()}
+        return _task_record(tid, self.r.hget(self.k.tasks(job_id), tid))
+
+    def task_infos(self, job_id: str, tids: list[str]) -> list[dict[str, str]]:
+        """:meth:`task_info` of several tasks of one job, in one round trip."""
+        if not tids:
+            return []
+        vs = self.r.hmget(self.k.tasks(job_id), tids)
+        return [_task_record(tid, v) for tid, v in zip(tids, vs, strict=True)]
 
     def done_indices(self, job_id: str, kind: str) -> list[int]:
         return sorted(int(x) for x in self.r.smembers(self.k.done(job_id, kind)))
@@ -296,16 +302,32 @@ class RedisBackend:
         token = last[0][0] if last else "0-0"
         args = [consumer, worker, c.lease_ms, "1" if reclaim else "0", c.max_attempts,
                 c.ban_after]  # fmt: skip
+        lost = self._unanswered.get(consumer)
+        if lost is not None:  # the last claim raised: the server may have taken a task
+            out = self._claim_in(lost[0], consumer, args, lost[1])
+            if out["r"] == "OK":
+                return ClaimedTask(lost[0], out["tid"], int(out["attempt"]), consumer, worker)
+        nonce = secrets.token_hex(8)
         start = 0
         while True:
             ids = self.r.zrange(self.k.ready, start, start + 99)
             for job_id in ids:
-                out = self._job("claim", job_id, args, keep_reply=True)
+                out = self._claim_in(job_id, consumer, args, nonce)
                 if out["r"] == "OK":
                     return ClaimedTask(job_id, out["tid"], int(out["attempt"]), consumer, worker)
             if len(ids) < 100:
                 return token
             start += 100
+
+    def _claim_in(self, job_id: str, consumer: str, args: list[Any], nonce: str
+                  ) -> dict[str, Any]:  # fmt: skip
+        """One job's claim script. Its nonce makes it idempotent: sent again (redis-py
+        retries a command whose reply was lost; a claim that raised is tried again first
+        by the next one), it returns the task it took the first time."""
+        self._unanswered[consumer] = (job_id, nonce)
+        out = self._job("claim", job_id, [*args, nonce], keep_reply=True)
+        self._unanswered.pop(consumer, None)
+        return out
 
     def wait_for_work(self, token: str, timeout: float) -> None:
         self.r.xread({self.k.doorbell: token or "0-0"}, count=1, block=max(1, int(timeout * 1e3)))
@@ -467,6 +489,14 @@ def _fmt(v: Any) -> str:
     if isinstance(v, list | dict):
         return json.dumps(v)
     return str(v)
+
+
+def _task_record(tid: str, v: str | None) -> dict[str, str]:
+    if not v:
+        return {}
+    t = json.loads(v)
+    t.setdefault("kind", tid[0])
+    return {k: str(x) for k, x in t.items()}
 
 
 def _worker_record(f: dict[str, str]) -> dict[str, Any]:

@@ -355,3 +355,45 @@ def test_every_key_of_a_job_is_in_its_hash_slot(redis_ns):
     assert {key_slot(k.encode()) for k in job_keys} == {key_slot(j.id.encode())}
     farm = [k for k in keys if j.id not in k]
     assert farm and {key_slot(k.encode()) for k in farm} == {key_slot(redis_ns.encode())}
+
+
+@pytest.mark.redis
+def test_a_claim_whose_reply_was_lost_gets_the_task_it_took(redis_ns):
+    """redis-py sends a command again when its reply is lost (a reset connection, a read
+    timeout), and the worker calls claim again when claim raised. The lost claim did run
+    on the server: sent again, it must return the task it took, not take a second one and
+    leave the first leased to nobody until its lease ran out (and then count as a failure
+    of this worker)."""
+    import redis
+    from mltfarm.services.queue.redis_backend import RedisBackend
+    from redis.backoff import NoBackoff
+    from redis.retry import Retry
+
+    from .conftest import SHARED_REDIS
+
+    b = RedisBackend(SHARED_REDIS, namespace=redis_ns, config=QueueConfig(lease_ms=60_000))
+    j = _job(b, n_units=4)
+    b.r.set_retry(Retry(NoBackoff(), 2))  # one call: 3 tries
+    parse, lose = b.r.parse_response, [0]
+
+    def lossy(conn, command_name, **options):
+        reply = parse(conn, command_name, **options)  # the server ran the command
+        if command_name == "EVALSHA" and lose[0] > 0:
+            lose[0] -= 1
+            raise redis.ConnectionError("connection reset before the reply was read")
+        return reply
+
+    b.r.parse_response = lossy
+    lose[0] = 1  # redis-py's own retry sends the claim again
+    t = _claim(b, "w1", 0)
+    assert (t.tid, t.attempt) == ("u0", 1)
+    lose[0] = 3  # every try of one claim call: it raises, and the worker claims again
+    with pytest.raises(redis.ConnectionError):
+        b.claim("w1", "w1/1", True)
+    t1 = _claim(b, "w1", 1)
+    assert (t1.tid, t1.attempt) == ("u1", 1)
+    job = b.get_job(j.id)
+    assert (job.running, job.queued) == (2, 2)  # no task leased to nobody
+    assert [x.tid for x in (_claim(b, "w1", 0), _claim(b, "w1", 1))] == ["u2", "u3"]
+    assert b.complete(t, "r0", {}, 1.0) == Outcome.OK  # the attempts handed out are live
+    assert b.complete(t1, "r1", {}, 1.0) == Outcome.OK

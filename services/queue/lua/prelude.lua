@@ -5,6 +5,7 @@
 -- apply; they are wake-ups and counters that the scheduler's tick repairs if lost.
 local KJ, KT, KQ, KL = KEYS[1], KEYS[2], KEYS[3], KEYS[4]  -- job, tasks, queue, leases
 local KDB, KDU, KWF = KEYS[5], KEYS[6], KEYS[7]           -- done:b, done:u, wfail
+local KC = KEYS[8]                                         -- claims (last one per consumer)
 local TERMINAL = {done = true, failed = true, canceled = true}
 local fx = {ev = {}, m = {}, w = {}}
 local JOB = string.match(KJ, '{(.*)}')
