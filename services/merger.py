@@ -8,7 +8,9 @@ Exactly once, and bitwise reproducible:
 * The final image is a left fold over units in canonical order ``0..n-1`` (``acc += u_i``,
   bitwise what ``merge_films(units)`` gives), whatever order results arrived in. Units that
   arrive early wait on disk (or in a bounded cache) until their turn; the running prefix sum
-  is checkpointed to the result store, and only then are the folded unit files deleted.
+  is checkpointed to the result store (every ``checkpoint_interval_seconds``, or once
+  ``checkpoint_bytes`` of folded results wait there), and only then are the folded unit
+  files deleted.
 * A restarted merger loads the checkpoint (units ``0..k-1``), re-reads the accepted units
   ``>= k`` from the store and carries on; nothing is lost or counted twice.
 
@@ -42,6 +44,7 @@ log = logging.getLogger("mltfarm.merger")
 _HDR = struct.Struct("<8sQQ")
 _MAGIC = b"MLTFMRG2"  # then n int32 fold counts, then the prefix's result bytes
 _MAGIC_V1 = b"MLTFMRG1"
+MIN_CHECKPOINT_UNITS = 4  # a checkpoint by bytes frees at least this many results
 
 
 @dataclass
@@ -253,9 +256,13 @@ class Merger:
         js.last_ckpt = time.monotonic()
 
     def _checkpoint_due(self, js: JobMerge) -> bool:
-        """Enough folded results wait in the store for a checkpoint to free them."""
+        """Enough folded results wait in the store for a checkpoint to free them (and at
+        least a few: a checkpoint is a film too, of huge films it would double the bytes
+        written)."""
         limit = self.settings.checkpoint_bytes
-        return bool(limit) and not self.settings.keep_unit_results and js.unsaved_bytes >= limit
+        if not limit or self.settings.keep_unit_results:
+            return False
+        return js.unsaved_bytes >= limit and js.prefix_k - js.ckpt_k >= MIN_CHECKPOINT_UNITS
 
     def preview(self, js: JobMerge, final=None) -> None:
         """The preview: the canonical prefix plus the early units held in memory."""

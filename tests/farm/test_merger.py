@@ -145,15 +145,19 @@ def test_lost_result_file_is_run_again(farm):
     assert b.get_job(job.id).units_done == job.n_units - 1
 
 
-@pytest.mark.parametrize("limit_films", [3, 0])
+@pytest.mark.parametrize("limit_films", [4, 0, 0.5])
 def test_folded_results_leave_the_store_once_enough_wait(farm, limit_films):
     """A fast farm folds many results between two timed checkpoints, and each stays in the
     store until a checkpoint covers it: ``checkpoint_bytes`` of them bring the checkpoint
-    forward (0: by time only)."""
+    forward (0: by time only), but each frees at least MIN_CHECKPOINT_UNITS results (of
+    films larger than the limit, a checkpoint per unit would double the bytes written)."""
+    from mltfarm.services.merger import MIN_CHECKPOINT_UNITS
+
     fs, b, st, scene, s, job = farm
     film_bytes = fk.run_unit(scene, s, 0, None).film.nbytes
     fs = fs.model_copy(update={"checkpoint_interval_seconds": 1e9,
-                               "checkpoint_bytes": limit_films * film_bytes})  # fmt: skip
+                               "checkpoint_bytes": int(limit_films * film_bytes)})  # fmt: skip
+    every = max(limit_films, MIN_CHECKPOINT_UNITS) if limit_films else 0
     m = Merger(b, fs, fk)
     claimed = {}
     while isinstance(t := b.claim("w", "w/0", False), ClaimedTask):
@@ -169,9 +173,9 @@ def test_folded_results_leave_the_store_once_enough_wait(farm, limit_films):
         js = m.jobs[job.id]
         assert js.prefix_k == i + 1
         kept = [k for k in range(i + 1) if st.exists(rels[k])]
-        covered = (i + 1) // limit_films * limit_films if limit_films else 0
+        covered = (i + 1) // every * every if every else 0
         assert js.ckpt_k == covered and kept == list(range(covered, i + 1))
-    assert job.n_units >= 2 * max(limit_films, 1)  # the trigger fired more than once
+    assert job.n_units >= 2 * MIN_CHECKPOINT_UNITS  # the trigger fired more than once
 
 
 def test_preview_is_written_while_rendering(farm):
