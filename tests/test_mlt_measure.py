@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 from mltfarm.services.render import kernel
 from mltfarm.services.render.integrators import connect as cn
+from mltfarm.services.render.integrators.layout import Layout
 from mltfarm.services.render.integrators.mlt_path import LUMINANCE, Paths, dot, measure, unit
 from mltfarm.services.render.integrators.subpath import (
     camera_dims,
@@ -53,13 +54,13 @@ def _context(name: str):
 
 
 def unweighted_connect(ctx, cam, lp, s, t, u):
-    """BDPT's contribution of strategy (s, t) without its MIS weight: C* = f / p_{s,t}."""
-    saved = cn.mis_weight
-    cn.mis_weight = lambda *a: np.ones(int(np.count_nonzero(a[-1])))
-    try:
-        return cn.connect(ctx, cam, lp, s, t, u)
-    finally:
-        cn.mis_weight = saved
+    """BDPT's contribution of strategy (s, t) without its MIS weight: C* = f / p_{s,t};
+    u: (n, 3) the light sample of s == 1. Returns L (n, 3) and the light-tracing pixel."""
+    n = s.shape[0]
+    lay = Layout(0, 0, 0, 0, -1, 3)
+    con = cn.connect(ctx, cam, lp, s[:, None], t[:, None], np.ascontiguousarray(u), lay,
+                     np.zeros(n, np.int64), mis=False)  # fmt: skip
+    return con.L[:, 0], con.pixel[:, 0]
 
 
 def paths_of(ctx, cam, lp, rows, s: int, t: int, u) -> Paths:
@@ -115,8 +116,8 @@ def comparisons(name: str) -> list[dict]:
     for L in range(3, M + 2):
         for s in range(0, L):
             t = L - s
-            con = unweighted_connect(ctx, cam, lp, np.full(n, s), np.full(n, t), Un)
-            rows = np.nonzero(con.L.max(axis=1) > 0)[0]
+            con_L, con_pixel = unweighted_connect(ctx, cam, lp, np.full(n, s), np.full(n, t), Un)
+            rows = np.nonzero(con_L.max(axis=1) > 0)[0]
             if rows.size == 0:
                 continue
             P = paths_of(ctx, cam, lp, rows, s, t, Un)
@@ -139,8 +140,8 @@ def comparisons(name: str) -> list[dict]:
                                 glass_c=bool(glass[k, s:].any()),
                                 mirror_l=bool(mirror[k, :s].any()),
                                 mirror_c=bool(mirror[k, s:].any()), delta=bool(delta[k]),
-                                ours=ours[k], bdpt=con.L[rows[k]], pixel=int(m.pixel[k]),
-                                bdpt_pixel=int(con.pixel[rows[k]]),
+                                ours=ours[k], bdpt=con_L[rows[k]], pixel=int(m.pixel[k]),
+                                bdpt_pixel=int(con_pixel[rows[k]]),
                                 mids=tuple(int(x) for x in P.mid[k, :L])))  # fmt: skip
     return out
 

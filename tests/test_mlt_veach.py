@@ -19,7 +19,7 @@ import pytest
 from mltfarm.services.render import kernel as K  # noqa: N812
 from mltfarm.services.render.film import Film
 from mltfarm.services.render.integrators import bdpt, mlt
-from mltfarm.services.render.integrators.subpath import camera_dims, light_dims
+from mltfarm.services.render.integrators.layout import all_strategies, camera_dims
 from mltfarm.services.render.scene import builtin
 from mltfarm.services.render.scene.builtin_geometry import look_at, rect
 from mltfarm.services.render.scene.compile import compile_scene
@@ -89,19 +89,17 @@ def reference_bins(kind: str, M: int = M, n_samples: int = 1 << 19) -> np.ndarra
     """(pixels, path length) luminance of f, by BDPT with every strategy split by length."""
     cs = tiny(kind, M)
     ctx = K.context(cs, K.RenderSettings(integrator="bdpt", max_depth=M))
-    dead = bdpt.dead_strategies(ctx)
-    strat = [(s, t) for s, t in bdpt.strategies(M)
-             if not ((s == 0 and "s=0" in dead) or (s >= 1 and "s>=1" in dead))]  # fmt: skip
-    length = np.array([s + t - 1 for s, t in strat])
+    s_, t_ = bdpt.strategy_table(ctx, M)
+    length = s_ + t_ - 1
+    lay = all_strategies(M)
     rng = np.random.default_rng(12345)
     acc = np.zeros((ctx.camera.n_pixels, M))
     batch = 1 << 15
     for b0 in range(0, n_samples, batch):
         n = min(batch, n_samples - b0)
-        Uc, Ul = rng.random((n, camera_dims(M))), rng.random((n, light_dims(M)))
-        Un = rng.random((n, 3 * (M + 1)))
-        raster = np.column_stack([Uc[:, 0] * ctx.camera.width, Uc[:, 1] * ctx.camera.height])
-        pix, C, _ = bdpt.contributions(ctx, raster, Uc, Ul, Un, M)
+        X = rng.random((n, lay.dims))
+        raster = np.column_stack([X[:, 0] * ctx.camera.width, X[:, 1] * ctx.camera.height])
+        pix, C, _ = bdpt.contributions(ctx, raster, X, lay, M)
         for j in range(pix.shape[1]):
             ok = pix[:, j] >= 0
             np.add.at(acc[:, length[j] - 1], pix[ok, j], C[ok, j] @ LUM)

@@ -184,12 +184,12 @@ def test_bdpt_film_rejects_and_counts_injected_nonfinite_splats(monkeypatch):
     orig = bdpt.contributions
     injected = [0]
 
-    def poisoned(ctx, raster, U_cam, U_light, U_conn, max_depth):
-        pix, C, nv = orig(ctx, raster, U_cam, U_light, U_conn, max_depth)
+    def poisoned(ctx, raster, X, lay, max_depth):
+        pix, C, nv = orig(ctx, raster, X, lay, max_depth)
         C = C.copy()
         live = pix >= 0
         first = live.argmax(axis=1)  # one splat per poisoned lane, on a real pixel
-        bad = (U_conn[:, 0] < 0.1) & live.any(axis=1)
+        bad = (X[:, lay.connect] < 0.1) & live.any(axis=1)
         C[np.nonzero(bad)[0], first[bad], 2] = np.inf
         injected[0] += int(bad.sum())
         return pix, C, nv

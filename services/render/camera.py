@@ -115,3 +115,38 @@ class Camera:
         x = np.clip(px.astype(np.int64), 0, self.width - 1)
         y = np.clip(py.astype(np.int64), 0, self.height - 1)
         return y * self.width + x
+
+
+# -- the camera as a vertex of bidirectional paths (pbrt-v4's We, PDF_We, raster) ---------
+@scene_lane
+def raster_of(cam, d):
+    """(px, py, inside, cos): the continuous raster point where unit world direction d
+    from the camera meets the film, whether it is on the image, and cos(d, forward)."""
+    R = cam.R
+    x = d[0] * R[0, 0] + d[1] * R[1, 0] + d[2] * R[2, 0]
+    y = d[0] * R[0, 1] + d[1] * R[1, 1] + d[2] * R[2, 1]
+    z = d[0] * R[0, 2] + d[1] * R[1, 2] + d[2] * R[2, 2]
+    if not (z > 0.0):
+        return 0.0, 0.0, False, z
+    px = (1.0 - x / z / cam.tan_x) * 0.5 * cam.width
+    py = (1.0 - y / z / cam.tan_y) * 0.5 * cam.height
+    inside = px >= 0.0 and px < cam.width and py >= 0.0 and py < cam.height
+    return px, py, inside, z
+
+
+@scene_lane
+def camera_pdf_dir(cam, d):
+    """Solid-angle pdf of camera direction d by uniform raster sampling, 1 / (A cos^3);
+    0 off the image."""
+    _, _, inside, cos = raster_of(cam, d)
+    if not inside:
+        return 0.0
+    return 1.0 / ((2.0 * cam.tan_x) * (2.0 * cam.tan_y) * cos * cos * cos)
+
+
+@scene_lane
+def pixel_of(cam, px, py):
+    """The linear pixel index of raster point (px, py), clamped to the film."""
+    x = min(max(int(px), 0), cam.width - 1)
+    y = min(max(int(py), 0), cam.height - 1)
+    return y * cam.width + x

@@ -1,9 +1,11 @@
 """Wavefront bidirectional path tracing: every (s, t) strategy, combined with MIS.
 
 All lanes build their camera and light subpaths together (one Embree call per
-bounce for each), then each strategy (s, t) with s + t - 1 <= max_depth edges is
-evaluated for all lanes at once by :func:`connect.connect`. Strategies that can
-never contribute in the scene are not evaluated (see :func:`dead_strategies`).
+bounce for each, :mod:`.subpath`), then every strategy (s, t) with s + t - 1 <=
+max_depth edges of every lane is evaluated by one :func:`connect.connect` (one
+Embree ``occluded`` call for all their shadow rays). Strategies that can never
+contribute in the scene are not evaluated (see :func:`dead_strategies`), and the
+render metadata say so (:func:`skip_report`).
 """
 
 from __future__ import annotations
@@ -11,10 +13,15 @@ from __future__ import annotations
 import numpy as np
 
 from ..film import Film
+from ..jit import kernel
+from ..streams import uniform
 from .common import SceneContext
 from .connect import connect
+from .layout import CameraDim, Layout, all_strategies
 from .path import PathStats
-from .subpath import camera_dims, camera_subpaths, light_dims, light_subpaths
+from .subpath import trace_camera, trace_light
+
+BATCH = 4096  # lanes per batch: the vertex and connection records take ~10 KB a lane
 
 
 def strategies(max_depth: int) -> list[tuple[int, int]]:
@@ -46,36 +53,37 @@ def dead_strategies(ctx: SceneContext) -> dict[str, str]:
     return dead
 
 
-def contributions(ctx: SceneContext, raster: np.ndarray, U_cam: np.ndarray,
-                  U_light: np.ndarray, U_conn: np.ndarray, max_depth: int
-                  ) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
+def strategy_table(ctx: SceneContext, max_depth: int) -> tuple[np.ndarray, np.ndarray]:
+    """(s, t) (m,) int64 of the strategies evaluated in this scene (see
+    :func:`dead_strategies`, which says why the others are not)."""
+    dead = dead_strategies(ctx)
+    st = [(s, t) for s, t in strategies(max_depth)
+          if not ((s == 0 and "s=0" in dead) or (s >= 1 and "s>=1" in dead))]  # fmt: skip
+    if not st:
+        return np.zeros(1, np.int64), np.zeros(1, np.int64)  # one empty slot (t = 0)
+    a = np.array(st, dtype=np.int64)
+    return a[:, 0].copy(), a[:, 1].copy()
+
+
+def contributions(ctx: SceneContext, raster: np.ndarray, X: np.ndarray, lay: Layout,
+                  max_depth: int) -> tuple[np.ndarray, np.ndarray, int]:  # fmt: skip
     """All strategies of one BDPT sample per lane.
 
-    raster: (n, 2) film positions. Returns pixel (n, m) int64 (-1: no splat),
-    C (n, m, 3) MIS-weighted contributions for the m live strategies, and the
-    number of subpath vertices.
+    raster: (n, 2) film positions; X: (n, lay.dims) samples (:func:`.layout.all_strategies`).
+    Returns pixel (n, m) int64 (-1: no splat), C (n, m, 3) MIS-weighted contributions for
+    the m strategies of :func:`strategy_table` and the number of subpath vertices.
     """
     n = raster.shape[0]
-    cam = camera_subpaths(ctx, raster, U_cam, np.full(n, max_depth + 1))
-    lp = light_subpaths(ctx, U_light, np.full(n, max_depth))
-    own_pixel = ctx.camera.pixel_index(raster[:, 0], raster[:, 1])
-    dead = dead_strategies(ctx)
-    pixels, values = [], []
-    for s, t in strategies(max_depth):
-        if (s == 0 and "s=0" in dead) or (s >= 1 and "s>=1" in dead):
-            continue
-        if not np.any((cam.count >= t) & (lp.count >= s)):
-            # Keep the strategy's slot so that every call returns the same m.
-            pixels.append(np.full(n, -1, np.int64))
-            values.append(np.zeros((n, 3)))
-            continue
-        c = connect(ctx, cam, lp, np.full(n, s), np.full(n, t), U_conn[:, 3 * (t - 1) : 3 * t])
-        pixels.append(c.pixel if t == 1 else np.where(c.L.max(axis=1) > 0, own_pixel, -1))
-        values.append(c.L)
-    if not pixels:
-        return np.full((n, 1), -1, np.int64), np.zeros((n, 1, 3)), int(cam.count.sum())
-    verts = int(cam.count.sum() + lp.count.sum())
-    return np.stack(pixels, axis=1), np.stack(values, axis=1), verts
+    raster = np.ascontiguousarray(raster, dtype=np.float64)
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    cam = trace_camera(ctx, raster, X, lay, np.full(n, max_depth + 1, np.int64))
+    lp = trace_light(ctx, X, lay, np.full(n, max_depth, np.int64))
+    own = ctx.camera.pixel_index(raster[:, 0], raster[:, 1])
+    s, t = strategy_table(ctx, max_depth)
+    S = np.ascontiguousarray(np.broadcast_to(s, (n, s.size)))
+    T = np.ascontiguousarray(np.broadcast_to(t, (n, t.size)))
+    c = connect(ctx, cam, lp, S, T, X, lay, own)
+    return c.pixel, c.L, int(cam.count.sum() + lp.count.sum())
 
 
 def splat(film: Film, pixel: np.ndarray, C: np.ndarray, scale: np.ndarray | None = None) -> None:
@@ -86,21 +94,33 @@ def splat(film: Film, pixel: np.ndarray, C: np.ndarray, scale: np.ndarray | None
     film.add(pixel[live], C[live])
 
 
+@kernel
+def _samples(key, s0, X):
+    """Row i of X: the uniforms of sample s0 + i, uniform(key, sample * D + column)."""
+    n, D = X.shape
+    for i in range(n):
+        base = np.uint64(s0 + i) * np.uint64(D)
+        for j in range(D):
+            X[i, j] = uniform(key, base + np.uint64(j))
+
+
 def render_samples(ctx: SceneContext, film: Film, sample_begin: int, sample_end: int,
-                   rng: np.random.Generator, max_depth: int, batch: int = 1 << 15
+                   rng: np.random.Generator, max_depth: int, batch: int = BATCH
                    ) -> PathStats:  # fmt: skip
+    """Samples [begin, end) of the (spp x pixels) index space into film; sample i's
+    numbers depend only on the unit's stream key (the first draw of rng) and i."""
     stats = PathStats()
-    n_pix = ctx.camera.n_pixels
+    key = np.uint64(rng.integers(0, 2**63 - 1, dtype=np.int64))
+    lay = all_strategies(max_depth)
+    cam, n_pix = ctx.camera, ctx.camera.n_pixels
     for b0 in range(sample_begin, sample_end, batch):
-        b1 = min(b0 + batch, sample_end)
-        n = b1 - b0
-        pixel = np.arange(b0, b1, dtype=np.int64) % n_pix
-        U_cam = rng.random((n, camera_dims(max_depth)))
-        U_light = rng.random((n, light_dims(max_depth)))
-        U_conn = rng.random((n, 3 * (max_depth + 1)))
-        w = ctx.camera.width
-        raster = np.column_stack([pixel % w + U_cam[:, 0], pixel // w + U_cam[:, 1]])
-        pix, C, nv = contributions(ctx, raster, U_cam, U_light, U_conn, max_depth)
+        n = min(batch, sample_end - b0)
+        X = np.empty((n, lay.dims))
+        _samples(key, b0, X)
+        pixel = np.arange(b0, b0 + n, dtype=np.int64) % n_pix
+        fx, fy = lay.camera + CameraDim.FILM_X, lay.camera + CameraDim.FILM_Y
+        raster = np.column_stack([pixel % cam.width + X[:, fx], pixel // cam.width + X[:, fy]])
+        pix, C, nv = contributions(ctx, raster, X, lay, max_depth)
         splat(film, pix, C)
         stats.vertices += nv
         stats.samples += n

@@ -1,289 +1,284 @@
-"""Connection strategies (s, t) of bidirectional path tracing with MIS weights.
+"""Connection strategies (s, t) of bidirectional path tracing with MIS weights, per lane.
 
-:func:`connect` evaluates one strategy per lane, where ``s`` light vertices and
-``t`` camera vertices may differ from lane to lane (multiplexed MLT picks one per
-chain). It follows pbrt-v4's ``ConnectBDPT`` and ``MISWeight`` (power heuristic
-with beta = 1, i.e. the balance heuristic as in pbrt): the reverse densities of
-the up-to-four vertices around the connection are recomputed on copies of the
-pdf arrays, then the ratios r_i are accumulated along both subpaths.
+:func:`connect` evaluates, for every lane i and slot j, strategy (S[i, j], T[i, j]):
+bdpt and pssmlt give every lane all strategies, mmlt one per chain (or all of one
+path length for its bootstrap). It follows pbrt-v4's ``ConnectBDPT`` and
+``MISWeight`` (the balance heuristic, as in pbrt): the reverse densities of the up to
+four vertices around the connection are recomputed as overrides, then the ratios
+r_i are accumulated along both subpaths. One kernel evaluates every strategy and
+writes the shadow rays of those that need one; a single Embree ``occluded`` call
+tests them all, and a second kernel drops the blocked ones.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from typing import NamedTuple
 
 import numpy as np
 
-from .. import bsdfs
-from ..bsdfs import IMPORTANCE, RADIANCE
-from ..frame import Frame, dot, unit
-from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
+from .. import vecmath as vm
+from ..accel import segment
+from ..bsdfs import IMPORTANCE, RADIANCE, bsdf_eval, bsdf_is_delta, bsdf_pdf
+from ..camera import camera_pdf_dir, pixel_of, raster_of
+from ..jit import kernel, lane, scene_lane
+from ..light_lanes import le_area, pdf_emit_dir, pdf_emit_pos, sample_li
 from .common import SceneContext
-from .subpath import LIGHT, SURFACE, Subpaths, convert_density, shading_correction
+from .layout import ConnectDim, Layout
+from .subpath import CAMERA, LIGHT, SURFACE, Subpaths, convert_density, row2, shading_correction
+
+ZERO = (0.0, 0.0, 0.0)
 
 
-@dataclass
-class Connection:
-    L: np.ndarray  # (n, 3) MIS-weighted contribution (0 where invalid)
-    pixel: np.ndarray  # (n,) int64 target pixel for t == 1 strategies (else -1)
-    rays: int = 0
+class Connections(NamedTuple):
+    pixel: np.ndarray  # (n, m) int64 splat pixel of each strategy (-1: nothing to add)
+    L: np.ndarray  # (n, m, 3) float64 MIS-weighted contributions (0 where invalid)
+    rays: int  # shadow rays traced
 
 
-def _f(ctx: SceneContext, mid, ns, ng, wo, wi, mode: int) -> np.ndarray:
-    """BSDF value (k, 3) at a surface vertex for world directions wo, wi."""
-    frame = Frame(ns)
-    f = bsdfs.eval(ctx.scene.materials, mid, frame.to_local(wo), frame.to_local(wi), mode)
+class Shadows(NamedTuple):
+    """Shadow rays of a batch of connections."""
+
+    slot: np.ndarray  # (r,) int64 flat index i * m + j of the connection
+    o32: np.ndarray  # (r, 3) float32
+    d32: np.ndarray  # (r, 3) float32
+    tmax: np.ndarray  # (r,) float32
+
+
+@scene_lane
+def _f(mat, m, ns, ng, wo, wi, mode):
+    """BSDF value at a surface vertex for world directions wo, wi (with the adjoint
+    shading-normal correction in importance mode)."""
+    s, t = vm.coordinate_system(ns)
+    f = bsdf_eval(mat, m, vm.to_local(s, t, ns, wo), vm.to_local(s, t, ns, wi))
     if mode == IMPORTANCE:
-        f = f * shading_correction(ns, ng, wo, wi)[:, None]
+        f = vm.scale(f, shading_correction(ns, ng, wo, wi))
     return f
 
 
-def _pdf(ctx: SceneContext, mid, ns, wo, wi) -> np.ndarray:
-    """Solid-angle BSDF pdf (k,) at a surface vertex."""
-    frame = Frame(ns)
-    return bsdfs.pdf(ctx.scene.materials, mid, frame.to_local(wo), frame.to_local(wi))
+@scene_lane
+def _pdf(mat, m, ns, wo, wi):
+    """Solid-angle BSDF pdf at a surface vertex for world directions."""
+    s, t = vm.coordinate_system(ns)
+    return bsdf_pdf(mat, m, vm.to_local(s, t, ns, wo), vm.to_local(s, t, ns, wi))
 
 
-def _emission_pdf_dir(ctx: SceneContext, light, n_l, w) -> np.ndarray:
-    """pdf_dir (k,) of emitting unit direction w from a light vertex."""
-    L = ctx.scene.lights
-    kind = L.kind[light]
-    cos = dot(n_l, w)
-    area = np.where(cos > 0, cos / np.pi, 0.0)
-    cc = L.cos_cutoff[light]
-    local_z = np.einsum("kj,kj->k", w, L.to_world[light][:, :, 2])
-    spot = np.where(local_z > cc, 1.0 / (2 * np.pi * np.maximum(1 - cc, 1e-12)), 0.0)
-    out = np.where(kind == LIGHT_AREA, area, 0.0)
-    out = np.where(kind == LIGHT_POINT, 0.25 / np.pi, out)
-    return np.where(kind == LIGHT_SPOT, spot, out)
+@lane
+def _remap0(x):
+    return x if x != 0.0 else 1.0
 
 
-def _origin_pdf(ctx: SceneContext, light) -> np.ndarray:
-    """Area density (k,) of choosing a point on an area light as the path origin."""
-    L = ctx.scene.lights
-    is_area = L.kind[light] == LIGHT_AREA
-    area = np.where(is_area, L.area[light], 1.0)
-    return np.where(is_area, ctx.lights.pmf[light] / area, 0.0)
+@scene_lane
+def _connectable(mat, V, i, j):
+    return V.kind[i, j] == SURFACE and not bsdf_is_delta(mat, V.mid[i, j])
 
 
-_FIELDS = ("kind", "p", "ng", "ns", "wo", "beta", "mid", "light", "delta")
+@scene_lane
+def mis_weight(mat, ld, cam, C, Lp, i, s, t, pt_p, pt_ng, pt_ns, pt_wo, pt_mid, pt_light,
+               qs_p, qs_ng, qs_ns, qs_wo, qs_mid, qs_light, qs_kind, qs_fwd0, dl):  # fmt: skip
+    """pbrt-v4's MISWeight of strategy (s, t) of lane i, whose connection vertices are
+    pt (camera side; the camera itself when t == 1) and qs (light side; the resampled
+    light point when s == 1)."""
+    if s + t == 2:  # one edge: (0, 2) is the only strategy, (1, 1) is unused
+        return 1.0
+    w_qs = vm.normalize(vm.sub(qs_p, pt_p))
+    if s == 0:  # pt emits: its reverse density is that of a light origin
+        pt_rev = pdf_emit_pos(ld, pt_light)
+    elif qs_kind == LIGHT:
+        pt_rev = convert_density(pdf_emit_dir(ld, qs_light, qs_ng, vm.neg(w_qs)), qs_p, pt_p,
+                                 pt_ng)  # fmt: skip
+    else:
+        pt_rev = convert_density(_pdf(mat, qs_mid, qs_ns, qs_wo, vm.neg(w_qs)), qs_p, pt_p, pt_ng)
+    ptm_rev = 0.0
+    if t >= 2:
+        ptm_p, ptm_ng = row2(C.p, i, t - 2), row2(C.ng, i, t - 2)
+        w_ptm = vm.normalize(vm.sub(ptm_p, pt_p))
+        if s >= 1:
+            pdf = _pdf(mat, pt_mid, pt_ns, w_qs, w_ptm)
+        else:  # emitted from pt: its cosine density
+            pdf = max(vm.dot(pt_ng, w_ptm), 0.0) / math.pi
+        ptm_rev = convert_density(pdf, pt_p, ptm_p, ptm_ng)
+    qs_rev = 0.0
+    if s >= 1:
+        pdf = camera_pdf_dir(cam, w_qs) if t == 1 else _pdf(mat, pt_mid, pt_ns, pt_wo, w_qs)
+        qs_rev = convert_density(pdf, pt_p, qs_p, qs_ng)
+    qsm_rev = 0.0
+    if s >= 2:
+        qsm_p, qsm_ng = row2(Lp.p, i, s - 2), row2(Lp.ng, i, s - 2)
+        pdf = _pdf(mat, qs_mid, qs_ns, vm.neg(w_qs), vm.normalize(vm.sub(qsm_p, qs_p)))
+        qsm_rev = convert_density(pdf, qs_p, qsm_p, qsm_ng)
+    total = 0.0
+    ri = 1.0
+    for j in range(t - 1, 0, -1):  # camera side: vertices t-1 .. 1 (pt is not delta here)
+        rev = pt_rev if j == t - 1 else (ptm_rev if j == t - 2 else C.pdf_rev[i, j])
+        ri *= _remap0(rev) / _remap0(C.pdf_fwd[i, j])
+        if (j == t - 1 or not C.delta[i, j]) and not C.delta[i, j - 1]:
+            total += ri
+    ri = 1.0
+    for j in range(s - 1, -1, -1):  # light side: s-1 .. 0, vertex 0 unless a delta light
+        rev = qs_rev if j == s - 1 else (qsm_rev if j == s - 2 else Lp.pdf_rev[i, j])
+        ri *= _remap0(rev) / _remap0(qs_fwd0 if j == 0 else Lp.pdf_fwd[i, j])
+        prev_delta = dl if j == 0 else Lp.delta[i, j - 1]
+        if (j == s - 1 or not Lp.delta[i, j]) and not prev_delta:
+            total += ri
+    return 1.0 / (1.0 + total)
 
 
-def _gather(path: Subpaths, lanes: np.ndarray, i: np.ndarray) -> dict[str, np.ndarray]:
-    """Vertex i[j] of lane lanes[j] (i clamped at 0), one array per field."""
-    i = np.maximum(i, 0)
-    n, K = path.kind.shape
-    if lanes.size == n and n and np.all(i == i[0]):  # one strategy for all lanes: slices
-        return {k: getattr(path, k)[:, int(i[0])].copy() for k in _FIELDS}
-    flat = lanes * K + i
-    return {k: (a := getattr(path, k)).reshape(n * K, -1)[flat].reshape((flat.size, *a.shape[2:]))
-            for k in _FIELDS}  # fmt: skip
+@scene_lane
+def strategy(mat, ld, cam, C, Lp, i, s, t, u_sel, u0, u1, mis):
+    """Strategy (s, t) of lane i: (L, pixel, shadow, a, na, b, nb). L is the
+    MIS-weighted contribution (0 where the strategy cannot contribute), pixel the
+    splat pixel of light tracing (t == 1; -1 otherwise), shadow whether the segment
+    a -> b (geometric normals na, nb; zero nb: not on a surface) must be unblocked.
+    mis False: the unweighted contribution f / p (for tests of the measure)."""
+    none = (ZERO, -1, False, ZERO, ZERO, ZERO, ZERO)
+    if t < 1 or t > C.count[i] or s > Lp.count[i] or (s == 1 and t == 1):
+        return none
+    jt, js = t - 1, max(s - 1, 0)
+    pt_p, pt_ng, pt_ns, pt_wo = (
+        row2(C.p, i, jt),
+        row2(C.ng, i, jt),
+        row2(C.ns, i, jt),
+        row2(C.wo, i, jt),
+    )
+    pt_mid, pt_light = C.mid[i, jt], C.light[i, jt]
+    qs_p, qs_ng, qs_ns, qs_wo = (
+        row2(Lp.p, i, js),
+        row2(Lp.ng, i, js),
+        row2(Lp.ns, i, js),
+        row2(Lp.wo, i, js),
+    )
+    qs_mid, qs_light, qs_kind = Lp.mid[i, js], Lp.light[i, js], Lp.kind[i, js]
+    qs_fwd0, dl = Lp.pdf_fwd[i, 0], Lp.delta_light[i]
+    pixel, shadow = -1, True
+    a, na, b, nb = pt_p, pt_ng, qs_p, qs_ng
+    if s == 0:  # the camera subpath itself ends on an emitter
+        if t < 2 or C.kind[i, jt] != SURFACE or pt_light < 0:
+            return none
+        L = vm.mul(row2(C.beta, i, jt), le_area(ld, pt_light, pt_ng, pt_wo))
+        shadow = False
+    elif s == 1:  # next-event estimation: a resampled light vertex
+        if t < 2 or not _connectable(mat, C, i, jt):
+            return none
+        wi, _, Li, pdf, p_l, n_l, delta, light = sample_li(ld, pt_p, u_sel, u0, u1)
+        if not (pdf > 0.0):
+            return none
+        f = _f(mat, pt_mid, pt_ns, pt_ng, pt_wo, wi, RADIANCE)
+        L = vm.scale(vm.mul(vm.mul(row2(C.beta, i, jt), f), Li), abs(vm.dot(pt_ns, wi)) / pdf)
+        qs_p, qs_ng, qs_ns, qs_light, qs_kind = p_l, n_l, n_l, light, LIGHT
+        qs_fwd0, dl = pdf_emit_pos(ld, light), delta
+        b, nb = p_l, n_l
+    elif t == 1:  # light tracing: splat where the light vertex projects
+        if not _connectable(mat, Lp, i, js):
+            return none
+        o = (cam.o[0], cam.o[1], cam.o[2])
+        w = vm.sub(o, qs_p)
+        dist = vm.length(w)
+        wi = vm.scale(w, 1.0 / max(dist, 1e-300))
+        px, py, inside, _ = raster_of(cam, vm.neg(wi))
+        if not inside:
+            return none
+        f = _f(mat, qs_mid, qs_ns, qs_ng, qs_wo, wi, IMPORTANCE)
+        g = camera_pdf_dir(cam, vm.neg(wi)) * abs(vm.dot(qs_ns, wi)) / max(dist * dist, 1e-300)
+        L = vm.scale(vm.mul(row2(Lp.beta, i, js), f), g)  # beta f We cos / pdf
+        pixel = pixel_of(cam, px, py)
+        pt_p, pt_ng = o, ZERO
+        a, na, b, nb = qs_p, qs_ng, o, ZERO
+    else:  # join two surface vertices
+        if not (_connectable(mat, C, i, jt) and _connectable(mat, Lp, i, js)):
+            return none
+        d = vm.sub(qs_p, pt_p)
+        d2 = max(vm.dot(d, d), 1e-300)
+        dn = vm.scale(d, 1.0 / math.sqrt(d2))
+        f_pt = _f(mat, pt_mid, pt_ns, pt_ng, pt_wo, dn, RADIANCE)
+        f_qs = _f(mat, qs_mid, qs_ns, qs_ng, qs_wo, vm.neg(dn), IMPORTANCE)
+        G = abs(vm.dot(pt_ns, dn)) * abs(vm.dot(qs_ns, dn)) / d2
+        L = vm.scale(
+            vm.mul(vm.mul(row2(C.beta, i, jt), f_pt), vm.mul(f_qs, row2(Lp.beta, i, js))), G
+        )
+    if not (vm.max3(L) > 0.0):
+        return none
+    if not mis:
+        return L, pixel, shadow, a, na, b, nb
+    w = mis_weight(mat, ld, cam, C, Lp, i, s, t, pt_p, pt_ng, pt_ns, pt_wo, pt_mid, pt_light,
+                   qs_p, qs_ng, qs_ns, qs_wo, qs_mid, qs_light, qs_kind, qs_fwd0, dl)  # fmt: skip
+    return vm.scale(L, w), pixel, shadow, a, na, b, nb
 
 
-def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, s: np.ndarray, t: np.ndarray,
-            u: np.ndarray) -> Connection:  # fmt: skip
-    """Evaluate strategy (s[i], t[i]) for every lane i; u: (n, 3) uniforms for s == 1.
-
-    Lanes whose subpaths are too short, or whose strategy cannot contribute, get 0.
-    """
-    n_all = s.shape[0]
-    out_L = np.zeros((n_all, 3))
-    out_pixel = np.full(n_all, -1, np.int64)
-    valid = (t <= cam.count) & (s <= lp.count) & (t >= 1) & ~((s == 1) & (t == 1))
-    # From here on, arrays hold only the lanes whose subpaths are long enough.
-    lanes = np.nonzero(valid)[0]
-    if lanes.size == 0:
-        return Connection(out_L, out_pixel, 0)
-    n = lanes.size
-    s, t, u = s[lanes], t[lanes], u[lanes]
-    pixel = np.full(n, -1, np.int64)
-    ok = np.ones(n, bool)
-    pt, ptm = _gather(cam, lanes, t - 1), _gather(cam, lanes, t - 2)
-    qs, qsm = _gather(lp, lanes, s - 1), _gather(lp, lanes, s - 2)
-    mt = ctx.scene.materials
-    surf_pt = (pt["kind"] == SURFACE) & ~mt.is_delta[pt["mid"]]
-    surf_qs = (qs["kind"] == SURFACE) & ~mt.is_delta[qs["mid"]]
-    L = np.zeros((n, 3))
-    qs_pdf_fwd = np.zeros(n)  # light-origin density of a resampled light vertex (s == 1)
-    delta_light = lp.delta_light[lanes]  # is light vertex 0 a point or spot light
-    vis_a = np.zeros((n, 3))  # segment endpoints to test for visibility
-    vis_b = np.zeros((n, 3))
-    vis_na = np.zeros((n, 3))
-    vis_nb = np.zeros((n, 3))
-    need_vis = np.zeros(n, bool)
-
-    # s == 0: the camera subpath itself ends on an emitter.
-    c0 = ok & (s == 0) & (t >= 2) & (pt["kind"] == SURFACE) & (pt["light"] >= 0)
-    if np.any(c0):
-        li = pt["light"][c0].astype(np.int64)
-        L[c0] = pt["beta"][c0] * ctx.lights.le_area(li, pt["ng"][c0], pt["wo"][c0])
-
-    # s == 1: next-event estimation from the camera vertex (a resampled light vertex).
-    c1 = ok & (s == 1) & (t >= 2) & surf_pt
-    if np.any(c1) and not ctx.lights.empty:
-        ls = ctx.lights.sample_li(pt["p"][c1], u[c1, 0], u[c1, 1:3])
-        f = _f(ctx, pt["mid"][c1], pt["ns"][c1], pt["ng"][c1], pt["wo"][c1], ls.wi, RADIANCE)
-        cos = np.abs(dot(pt["ns"][c1], ls.wi))
-        good = ls.pdf > 0
-        val = pt["beta"][c1] * f * ls.Li * (cos / np.where(good, ls.pdf, 1.0))[:, None]
-        L[c1] = np.where(good[:, None], val, 0.0)
-        qs["p"][c1], qs["ng"][c1], qs["ns"][c1] = ls.p, ls.n, ls.n
-        qs["light"][c1], qs["kind"][c1] = ls.light, LIGHT
-        qs_pdf_fwd[c1] = _origin_pdf(ctx, ls.light)
-        delta_light[c1] = ls.delta
-        vis_a[c1], vis_na[c1], vis_b[c1], vis_nb[c1] = pt["p"][c1], pt["ng"][c1], ls.p, ls.n
-        need_vis[c1] = True
-
-    # t == 1: light tracing, splatted to the pixel the light vertex projects to.
-    ct = ok & (t == 1) & (s >= 2) & surf_qs
-    if np.any(ct):
-        cam_o = ctx.camera.o
-        w = cam_o - qs["p"][ct]
-        dist = np.linalg.norm(w, axis=1)
-        wi = w / np.maximum(dist, 1e-300)[:, None]
-        px, py, inside = ctx.camera.raster_of_direction(-wi)
-        # Directions outside the image have no importance; keep them finite.
-        cos_cam = np.where(inside, -wi @ ctx.camera.forward, 1.0)
-        We = ctx.camera.importance(-wi)
-        pdf = dist**2 / cos_cam
-        f = _f(ctx, qs["mid"][ct], qs["ns"][ct], qs["ng"][ct], qs["wo"][ct], wi, IMPORTANCE)
-        cos = np.abs(dot(qs["ns"][ct], wi))
-        val = qs["beta"][ct] * f * (We * cos / np.maximum(pdf, 1e-300))[:, None]
-        L[ct] = np.where(inside[:, None], val, 0.0)
-        pixel[ct] = np.where(inside, ctx.camera.pixel_index(px, py), -1)
-        pt["p"][ct], pt["ng"][ct], pt["kind"][ct] = cam_o, 0.0, 0
-        vis_a[ct], vis_na[ct], vis_b[ct] = qs["p"][ct], qs["ng"][ct], cam_o
-        need_vis[ct] = True
-
-    # s >= 2, t >= 2: join two surface vertices.
-    cg = ok & (s >= 2) & (t >= 2) & surf_pt & surf_qs
-    if np.any(cg):
-        d = qs["p"][cg] - pt["p"][cg]
-        d2 = np.maximum(dot(d, d), 1e-300)
-        dn = d / np.sqrt(d2)[:, None]
-        f_pt = _f(ctx, pt["mid"][cg], pt["ns"][cg], pt["ng"][cg], pt["wo"][cg], dn, RADIANCE)
-        f_qs = _f(ctx, qs["mid"][cg], qs["ns"][cg], qs["ng"][cg], qs["wo"][cg], -dn, IMPORTANCE)
-        G = np.abs(dot(pt["ns"][cg], dn)) * np.abs(dot(qs["ns"][cg], dn)) / d2
-        L[cg] = pt["beta"][cg] * f_pt * f_qs * qs["beta"][cg] * G[:, None]
-        vis_a[cg], vis_na[cg], vis_b[cg], vis_nb[cg] = (pt["p"][cg], pt["ng"][cg],
-                                                        qs["p"][cg], qs["ng"][cg])  # fmt: skip
-        need_vis[cg] = True
-
-    live = (c0 | c1 | ct | cg) & (L.max(axis=1) > 0)
-    check = live & need_vis
-    rays = int(np.count_nonzero(check))
-    if rays:
-        nb = vis_nb[check]
-        blocked = ~ctx.accel.visible(vis_a[check], vis_na[check], vis_b[check],
-                                     np.where((dot(nb, nb) > 0)[:, None], nb, 0.0))  # fmt: skip
-        idx = np.nonzero(check)[0]
-        live[idx[blocked]] = False
-    if np.any(live):
-        w = mis_weight(ctx, cam, lp, lanes, s, t, pt, ptm, qs, qsm, qs_pdf_fwd, delta_light, live)
-        out_L[lanes[live]] = L[live] * w[:, None]
-    pixel[~live] = -1
-    out_pixel[lanes] = pixel
-    return Connection(out_L, out_pixel, rays)
+@kernel
+def connect_lanes(mat, ld, cam, C, Lp, S, T, X, lay, own, mis, pixel, L, R, counts):
+    """Strategy (S[i, j], T[i, j]) (T 0: none) of every lane i and slot j into pixel
+    and L (n, m); the shadow rays into R. counts[0] out: rays in R."""
+    n, m = S.shape
+    nr = 0
+    for i in range(n):
+        for j in range(m):
+            s, t = S[i, j], T[i, j]
+            c = lay.connect + lay.connect_stride * max(t - 1, 0)
+            Lc, px, shadow, a, na, b, nb = strategy(
+                mat, ld, cam, C, Lp, i, s, t, X[i, c + ConnectDim.SELECT],
+                X[i, c + ConnectDim.U0], X[i, c + ConnectDim.U1], mis,
+            )  # fmt: skip
+            live = vm.max3(Lc) > 0.0
+            L[i, j, 0], L[i, j, 1], L[i, j, 2] = Lc[0], Lc[1], Lc[2]
+            pixel[i, j] = -1 if not live else (px if t == 1 else own[i])
+            if live and shadow:
+                o, d, tmax = segment(a, na, b, nb, True)
+                R.slot[nr], R.tmax[nr] = i * m + j, tmax
+                R.o32[nr, 0], R.o32[nr, 1], R.o32[nr, 2] = o[0], o[1], o[2]
+                R.d32[nr, 0], R.d32[nr, 1], R.d32[nr, 2] = d[0], d[1], d[2]
+                nr += 1
+    counts[0] = nr
 
 
-def mis_weight(ctx, cam: Subpaths, lp: Subpaths, lanes, s, t, pt, ptm, qs, qsm, qs_pdf_fwd,
-               delta_light, live: np.ndarray) -> np.ndarray:  # fmt: skip
-    """pbrt-v4's MISWeight for the connections in ``live`` (their subpaths are rows
-    ``lanes[live]`` of cam and lp); returns (k,) weights."""
-    idx = np.nonzero(live)[0]
-    rows_all = lanes[idx]
-    s, t = s[idx], t[idx]
-    g = {k: {a: v[idx] for a, v in d.items()} for k, d in
-         (("pt", pt), ("ptm", ptm), ("qs", qs), ("qsm", qsm))}  # fmt: skip
-    pt, ptm, qs, qsm = g["pt"], g["ptm"], g["qs"], g["qsm"]
-    k = idx.size
-    c_fwd, c_rev, c_delta = cam.pdf_fwd[rows_all], cam.pdf_rev[rows_all], cam.delta[rows_all]
-    l_fwd, l_rev, l_delta = lp.pdf_fwd[rows_all], lp.pdf_rev[rows_all], lp.delta[rows_all]
-    rows = np.arange(k)
-    i_pt, i_ptm = np.maximum(t - 1, 0), np.maximum(t - 2, 0)
-    i_qs, i_qsm = np.maximum(s - 1, 0), np.maximum(s - 2, 0)
-    has_ptm, has_qs, has_qsm = t >= 2, s >= 1, s >= 2
-
-    # The resampled light vertex of s == 1 replaces light vertex 0.
-    s1 = s == 1
-    l_fwd[rows[s1], 0] = qs_pdf_fwd[idx][s1]
-    c_delta[rows, i_pt] = False
-    l_delta[rows[has_qs], i_qs[has_qs]] = False
-
-    w_ptm = unit(ptm["p"] - pt["p"])
-    w_qs = unit(qs["p"] - pt["p"])
-    w_qsm = unit(qsm["p"] - qs["p"])
-    is_light_qs = qs["kind"] == LIGHT
-    # pt's reverse density: sampled from qs (s > 0) or as a light origin (s == 0).
-    pdf_qs_to_pt = np.zeros(k)
-    m = has_qs & is_light_qs
-    if np.any(m):
-        pdf_dir = _emission_pdf_dir(ctx, qs["light"][m].astype(np.int64), qs["ng"][m], -w_qs[m])
-        pdf_qs_to_pt[m] = convert_density(pdf_dir, qs["p"][m], pt["p"][m], pt["ng"][m])
-    m = has_qs & ~is_light_qs
-    if np.any(m):
-        pdf = _pdf(ctx, qs["mid"][m], qs["ns"][m], w_qsm[m], -w_qs[m])
-        pdf_qs_to_pt[m] = convert_density(pdf, qs["p"][m], pt["p"][m], pt["ng"][m])
-    m = ~has_qs
-    if np.any(m):
-        pdf_qs_to_pt[m] = _origin_pdf(ctx, pt["light"][m].astype(np.int64))
-    c_rev[rows, i_pt] = pdf_qs_to_pt
-
-    # ptm's reverse density: sampled from pt, which came from qs (or emitted, s == 0).
-    pdf_pt_to_ptm = np.zeros(k)
-    m = has_ptm & has_qs
-    if np.any(m):
-        pdf = _pdf(ctx, pt["mid"][m], pt["ns"][m], w_qs[m], w_ptm[m])
-        pdf_pt_to_ptm[m] = convert_density(pdf, pt["p"][m], ptm["p"][m], ptm["ng"][m])
-    m = has_ptm & ~has_qs
-    if np.any(m):
-        cos = np.maximum(dot(pt["ng"][m], w_ptm[m]), 0.0) / np.pi
-        pdf_pt_to_ptm[m] = convert_density(cos, pt["p"][m], ptm["p"][m], ptm["ng"][m])
-    c_rev[rows[has_ptm], i_ptm[has_ptm]] = pdf_pt_to_ptm[has_ptm]
-
-    # qs's reverse density: sampled from pt (the camera when t == 1).
-    if np.any(has_qs):
-        pdf_pt_to_qs = np.zeros(k)
-        m = has_qs & (t == 1)
-        if np.any(m):
-            pdf_dir = ctx.camera.pdf_direction(w_qs[m])
-            pdf_pt_to_qs[m] = convert_density(pdf_dir, pt["p"][m], qs["p"][m], qs["ng"][m])
-        m = has_qs & (t >= 2)
-        if np.any(m):
-            pdf = _pdf(ctx, pt["mid"][m], pt["ns"][m], pt["wo"][m], w_qs[m])
-            pdf_pt_to_qs[m] = convert_density(pdf, pt["p"][m], qs["p"][m], qs["ng"][m])
-        l_rev[rows[has_qs], i_qs[has_qs]] = pdf_pt_to_qs[has_qs]
-
-    # qsm's reverse density: sampled from qs, which came from pt.
-    if np.any(has_qsm):
-        m = has_qsm
-        pdf = _pdf(ctx, qs["mid"][m], qs["ns"][m], -w_qs[m], w_qsm[m])
-        l_rev[rows[m], i_qsm[m]] = convert_density(pdf, qs["p"][m], qsm["p"][m], qsm["ng"][m])
-
-    w = 1.0 / (1.0 + _ratio_sum(c_fwd, c_rev, c_delta, t, None)
-               + _ratio_sum(l_fwd, l_rev, l_delta, s, delta_light[idx]))  # fmt: skip
-    # Paths with a single edge have one strategy only: (0, 2), since (1, 1) is unused.
-    return np.where(s + t == 2, 1.0, w)
+@kernel
+def drop_blocked(R, n, occluded, pixel, L):
+    """Zero the connections whose shadow ray Embree found blocked (0)."""
+    m = pixel.shape[1]
+    for r in range(n):
+        if occluded[r] == 0:
+            i, j = R.slot[r] // m, R.slot[r] % m
+            pixel[i, j] = -1
+            L[i, j, 0], L[i, j, 1], L[i, j, 2] = 0.0, 0.0, 0.0
 
 
-def _ratio_sum(fwd, rev, delta, count, delta_light) -> np.ndarray:
-    """Sum of r_i along one subpath (pbrt's two loops in MISWeight), vectorized.
+def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, S: np.ndarray, T: np.ndarray,
+            X: np.ndarray, lay: Layout, own: np.ndarray, mis: bool = True
+            ) -> Connections:  # fmt: skip
+    """Strategies (S, T) (n, m) int64 of the subpaths cam and lp (n lanes) with the
+    light samples of X (n, lay.dims); own (n,) int64 is each lane's pixel; mis False
+    leaves out the MIS weights."""
+    n, m = S.shape
+    pixel, L = np.empty((n, m), np.int64), np.empty((n, m, 3))
+    R = Shadows(np.empty(n * m, np.int64), np.empty((n * m, 3), np.float32),
+                np.empty((n * m, 3), np.float32), np.empty(n * m, np.float32))  # fmt: skip
+    counts = np.zeros(1, np.int64)
+    c = np.ascontiguousarray
+    connect_lanes(ctx.scene.materials.kernel_data, ctx.lights.kernel_data, ctx.camera.data,
+                  cam, lp, c(S, dtype=np.int64), c(T, dtype=np.int64), X, lay,
+                  c(own, dtype=np.int64), bool(mis), pixel, L, R, counts)  # fmt: skip
+    r = int(counts[0])
+    if r:
+        occ = ctx.accel.run(R.o32[:r], R.d32[:r], R.tmax[:r], "OCCLUDED")
+        drop_blocked(R, r, np.asarray(occ), pixel, L)
+    return Connections(pixel, L, r)
 
-    r_i = prod_{i <= j < count} rev_j / fwd_j (zeros remapped to 1). Camera side
-    (delta_light None): i = count-1 .. 1. Light side: i = count-1 .. 0, where
-    vertex 0 counts unless it is a delta light. A term counts only if neither
-    vertex i nor i-1 is delta.
-    """
-    k, K = fwd.shape
-    pos = np.arange(K)
-    inside = pos[None, :] < count[:, None]
-    ratio = np.where(rev != 0, rev, 1.0) / np.where(fwd != 0, fwd, 1.0)
-    ratio = np.where(inside, ratio, 1.0)
-    ri = np.cumprod(ratio[:, ::-1], axis=1)[:, ::-1]  # ri[:, i] = prod_{j >= i} ratio[:, j]
-    prev_delta = np.empty_like(delta)
-    prev_delta[:, 1:] = delta[:, :-1]
-    prev_delta[:, 0] = True if delta_light is None else delta_light
-    counts_term = inside & ~delta & ~prev_delta
-    if delta_light is None:
-        counts_term[:, 0] = False
-    return np.where(counts_term, ri, 0.0).sum(axis=1)
+
+@kernel
+def _emission_pdf_lanes(ld, light, n_l, w, out):
+    for i in range(light.shape[0]):
+        out[i] = pdf_emit_dir(ld, light[i], vm.row(n_l, i), vm.row(w, i))
+
+
+def _emission_pdf_dir(ctx: SceneContext, light: np.ndarray, n_l: np.ndarray, w: np.ndarray
+                      ) -> np.ndarray:  # fmt: skip
+    """pdf_dir (k,) of emitting unit directions w (k, 3) from light vertices with normals
+    n_l (k, 3) (mlt's measure uses it)."""
+    out = np.empty(light.shape[0])
+    c = np.ascontiguousarray
+    _emission_pdf_lanes(ctx.lights.kernel_data, c(light, dtype=np.int64),
+                        c(n_l, dtype=np.float64), c(w, dtype=np.float64), out)  # fmt: skip
+    return out
+
+
+__all__ = ["CAMERA", "Connections", "connect"]

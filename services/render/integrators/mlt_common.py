@@ -20,17 +20,19 @@ from typing import Any
 
 import numpy as np
 
-from ..film import Film
+from ..film import Film, deposit
 from ..frame import LUMINANCE
+from ..jit import kernel
 from ..job import RNG_DIRECT, RNG_PROBE, BootstrapPart, NoLightError, Normalization, Plan, unit_rng
 from ..sampling import AliasTable
 from ..scene.compiled import LIGHT_POINT, LIGHT_SPOT
 from . import mmlt, pssmlt
 from .base import traits
-from .bdpt import splat
 from .common import SceneContext
-from .pss import DOMAIN_BOOTSTRAP, DOMAIN_CHAIN, propose, stream_keys, uniforms, wrap01
-from .subpath import camera_dims, light_dims
+from .pss import (
+    DOMAIN_BOOTSTRAP, DOMAIN_CHAIN, S1, S2, propose_lanes, stream_keys, uniforms, wrap01,
+)  # fmt: skip
+from .layout import CameraDim, one_strategy
 
 BOOTSTRAP_BLOCK = 4096
 DOMAIN_RESAMPLE = 3
@@ -144,9 +146,12 @@ def primary_samples(seed: int, index: np.ndarray, D: int, strata: int = 1,
 
 
 def _stratified_columns(s: Any, M: int) -> tuple[int, ...]:
+    """The film position, and mmlt's strategy coordinate (both layouts start with the
+    camera block)."""
+    film = (int(CameraDim.FILM_X), int(CameraDim.FILM_Y))
     if traits(s).multiplexed:
-        return (0, 1, camera_dims(M) + light_dims(M))
-    return (0, 1)
+        return (*film, one_strategy(M).strategy)
+    return film
 
 
 def bootstrap_samples(s: Any, index: np.ndarray, D: int, M: int) -> np.ndarray:
@@ -498,12 +503,59 @@ def fit_direct(ctx: SceneContext, s: Any, seconds: float, workers: int) -> tuple
     return s, direct_spp(s) * w * h / rate
 
 
+@kernel
+def metropolis_step(I_x, I_y, u_accept, large, kelemen, p_large, b, gain, pix_x, C_x, pix_y,
+                    C_y, X, Y, sums, stats, tally):  # fmt: skip
+    """One Metropolis step of every chain i: splat the proposal Y[i] (contributions C_y,
+    pixels pix_y, target I_y) weighted a / I(y) and the current state (1 - a) / I(x)
+    (Kelemen's weights if ``kelemen``), scaled by gain[i]; accept with u_accept[i] < a,
+    else keep (restore) the current row. tally (4,) int64 += accepted, large steps,
+    large steps accepted, non-finite targets (which are rejected)."""
+    for i in range(I_x.shape[0]):
+        Iy, Ix = I_y[i], I_x[i]
+        finite = math.isfinite(Iy)
+        if not finite:
+            tally[3] += 1
+            Iy = 0.0
+        a = min(1.0, Iy / Ix) if Ix > 0.0 else 1.0
+        if not (Iy > 0.0):
+            a = 0.0
+        if kelemen:
+            w_y = (a + large[i]) / (Iy + p_large * b[i])
+            w_x = (1.0 - a) / (Ix + p_large * b[i])
+        else:
+            w_y = a / Iy if Iy > 0.0 else 0.0
+            w_x = (1.0 - a) / Ix if Ix > 0.0 else 0.0
+        w_y, w_x = w_y * gain[i], w_x * gain[i]
+        for j in range(pix_y.shape[1]):
+            if finite and pix_y[i, j] >= 0:
+                deposit(sums, stats, pix_y[i, j], C_y[i, j, 0] * w_y, C_y[i, j, 1] * w_y,
+                        C_y[i, j, 2] * w_y)  # fmt: skip
+            if pix_x[i, j] >= 0:
+                deposit(sums, stats, pix_x[i, j], C_x[i, j, 0] * w_x, C_x[i, j, 1] * w_x,
+                        C_x[i, j, 2] * w_x)  # fmt: skip
+        tally[1] += large[i]
+        if not (u_accept[i] < a):
+            continue
+        tally[0] += 1
+        tally[2] += large[i]
+        I_x[i] = Iy
+        for j in range(X.shape[1]):
+            X[i, j] = Y[i, j]
+        for j in range(pix_y.shape[1]):
+            pix_x[i, j] = pix_y[i, j]
+            C_x[i, j, 0], C_x[i, j, 1], C_x[i, j, 2] = C_y[i, j, 0], C_y[i, j, 1], C_y[i, j, 2]
+
+
 def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
                depth: np.ndarray, n_mutations: int, film: Film, contrib: Contribution,
                D: int, M: int, b: float | np.ndarray = 1.0, gain: float | np.ndarray = 1.0
                ) -> dict[str, float]:  # fmt: skip
     """Advance chains (n,) in lockstep for n_mutations each, splatting into film
-    (each chain's splats scaled by its gain, see :func:`chain_starts`).
+    (each chain's splats scaled by its gain, see :func:`chain_starts`). A step is the
+    proposals (:func:`pss.propose_lanes`), their contributions (the walk and connection
+    kernels) and :func:`metropolis_step`; a chain's splats depend only on (job seed,
+    chain index, start state).
 
     options["kelemen_weights"] switches to Kelemen et al.'s large-step weighting:
     splats (a + large) / (I(y) + p_large b) and (1 - a) / (I(x) + p_large b),
@@ -511,43 +563,32 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     """
     opts = s.options or {}
     kelemen = bool(opts.get("kelemen_weights", False))
+    sigma = float(opts.get("sigma") or 0.0)
     depth_arg = depth if traits(s).per_length_b else None
     keys = stream_keys(s.seed, DOMAIN_CHAIN, chains)
+    n = chains.size
+    c = np.ascontiguousarray
     # ---- chain state (one row per chain) -----------------------------------------
-    X = start_samples(ctx, s, start, depth_arg, D, M)  # (n, D) current primary samples
+    X = c(start_samples(ctx, s, start, depth_arg, D, M), dtype=np.float64)  # (n, D) current
     pix_x, C_x, I_x, verts = contrib(ctx, X, depth_arg, M)  # its splats and target
-    I_x = np.where(np.isfinite(I_x), I_x, 0.0)
+    pix_x, C_x = c(pix_x, dtype=np.int64), c(C_x, dtype=np.float64)
+    I_x = c(np.where(np.isfinite(I_x), I_x, 0.0))
+    Y, large, u_acc = np.empty_like(X), np.empty(n, bool), np.empty(n)  # the proposals
     # -------------------------------------------------------------------------------
-    counts = {"mutations": 0.0, "accepted": 0.0, "large_steps": 0.0, "large_accepted": 0.0,
-              "nonfinite": 0.0, "vertices": float(verts),
-              "zero_start": float(np.sum(I_x <= 0))}  # fmt: skip
+    b_n = c(np.broadcast_to(np.asarray(b, dtype=np.float64), (n,)))
+    gain_n = c(np.broadcast_to(np.asarray(gain, dtype=np.float64), (n,)))
+    tally = np.zeros(4, np.int64)
+    counts = {"vertices": float(verts), "zero_start": float(np.sum(I_x <= 0))}
     for step in range(n_mutations):
-        Y, large, u_acc = propose(X, keys, step, s.p_large, sigma=opts.get("sigma"))
+        propose_lanes(keys, step, float(s.p_large), S1, S2, sigma, X, Y, large, u_acc)
         pix_y, C_y, I_y, verts = contrib(ctx, Y, depth_arg, M)
-        bad = ~np.isfinite(I_y)
-        counts["nonfinite"] += float(np.count_nonzero(bad))
-        I_y = np.where(bad, 0.0, I_y)
-        C_y = np.where(bad[:, None, None], 0.0, C_y)
-        a = np.where(I_x > 0, np.minimum(1.0, I_y / np.where(I_x > 0, I_x, 1.0)), 1.0)
-        a = np.where(I_y > 0, a, 0.0)
-        if kelemen:
-            w_y = (a + large) / (I_y + s.p_large * b)
-            w_x = (1 - a) / (I_x + s.p_large * b)
-        else:
-            w_y = np.where(I_y > 0, a / np.where(I_y > 0, I_y, 1.0), 0.0)
-            w_x = np.where(I_x > 0, (1 - a) / np.where(I_x > 0, I_x, 1.0), 0.0)
-        splat(film, pix_y, C_y, w_y * gain)
-        splat(film, pix_x, C_x, w_x * gain)
-        acc = u_acc < a
-        X = np.where(acc[:, None], Y, X)
-        pix_x = np.where(acc[:, None], pix_y, pix_x)
-        C_x = np.where(acc[:, None, None], C_y, C_x)
-        I_x = np.where(acc, I_y, I_x)
-        counts["mutations"] += chains.size
-        counts["accepted"] += float(np.count_nonzero(acc))
-        counts["large_steps"] += float(np.count_nonzero(large))
-        counts["large_accepted"] += float(np.count_nonzero(acc & large))
+        metropolis_step(I_x, c(I_y, dtype=np.float64), u_acc, large, kelemen, float(s.p_large),
+                        b_n, gain_n, pix_x, C_x, c(pix_y, dtype=np.int64),
+                        c(C_y, dtype=np.float64), X, Y, film.sums, film.stats, tally)  # fmt: skip
         counts["vertices"] += verts
+    counts.update(mutations=float(n * n_mutations), accepted=float(tally[0]),
+                  large_steps=float(tally[1]), large_accepted=float(tally[2]),
+                  nonfinite=float(tally[3]))  # fmt: skip
     return counts
 
 

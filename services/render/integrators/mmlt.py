@@ -14,11 +14,23 @@ import numpy as np
 from ..frame import LUMINANCE
 from .common import SceneContext
 from .connect import connect
-from .subpath import camera_dims, camera_subpaths, light_dims, light_subpaths
+from .layout import CameraDim, Layout, one_strategy
+from .subpath import Subpaths, trace_camera, trace_light
 
 
 def dims(max_depth: int) -> int:
-    return camera_dims(max_depth) + light_dims(max_depth) + 4
+    return one_strategy(max_depth).dims
+
+
+def _subpaths(ctx: SceneContext, X: np.ndarray, lay: Layout, t: np.ndarray, s: np.ndarray
+              ) -> tuple[np.ndarray, Subpaths, Subpaths]:  # fmt: skip
+    """(raster (n, 2), camera subpaths of t (n,) vertices, light subpaths of s)."""
+    cam = ctx.camera
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    raster = np.column_stack([X[:, lay.camera + CameraDim.FILM_X] * cam.width,
+                              X[:, lay.camera + CameraDim.FILM_Y] * cam.height])  # fmt: skip
+    c = trace_camera(ctx, raster, X, lay, np.ascontiguousarray(t, dtype=np.int64))
+    return raster, c, trace_light(ctx, X, lay, np.ascontiguousarray(s, dtype=np.int64))
 
 
 def choose_strategy(depth: np.ndarray, u: np.ndarray, s0_dead: bool
@@ -38,19 +50,15 @@ def contribution(ctx: SceneContext, X: np.ndarray, depth: np.ndarray, max_depth:
 
     Returns pixel (n, 1), C (n, 1, 3), I (n,) (luminance of C) and vertices traced.
     """
-    Dc, Dl = camera_dims(max_depth), light_dims(max_depth)
-    Uc, Ul, Un = X[:, :Dc], X[:, Dc : Dc + Dl], X[:, Dc + Dl :]
-    s, t, n_live = choose_strategy(depth, Un[:, 0], not ctx.lights.has_area)
-    cam_ = ctx.camera
-    raster = np.column_stack([Uc[:, 0] * cam_.width, Uc[:, 1] * cam_.height])
-    cam = camera_subpaths(ctx, raster, Uc, t)
-    lp = light_subpaths(ctx, Ul, s)
-    c = connect(ctx, cam, lp, s, t, Un[:, 1:4])
-    C = c.L * np.where(n_live > 0, n_live, 0)[:, None]
-    own = cam_.pixel_index(raster[:, 0], raster[:, 1])
-    pixel = np.where(t == 1, c.pixel, own)
+    lay = one_strategy(max_depth)
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    s, t, n_live = choose_strategy(depth, X[:, lay.strategy], not ctx.lights.has_area)
+    raster, cam, lp = _subpaths(ctx, X, lay, t, s)
+    own = ctx.camera.pixel_index(raster[:, 0], raster[:, 1])
+    c = connect(ctx, cam, lp, s[:, None], t[:, None], X, lay, own)
+    C = c.L[:, 0] * np.where(n_live > 0, n_live, 0)[:, None]
     I = C @ LUMINANCE
-    pixel = np.where(I > 0, pixel, -1)
+    pixel = np.where(I > 0, c.pixel[:, 0], -1)
     return pixel[:, None], C[:, None, :], I, int(cam.count.sum() + lp.count.sum())
 
 
@@ -59,22 +67,19 @@ def strategy_luminance(ctx: SceneContext, X: np.ndarray, depth: np.ndarray, max_
     """(n, max_depth + 1) luminance of each strategy s of a path of ``depth`` edges
     built from X's subpaths (MIS-weighted, not scaled by the number of strategies);
     0 where s is not one of that length's strategies."""
-    Dc, Dl = camera_dims(max_depth), light_dims(max_depth)
-    Uc, Ul, Un = X[:, :Dc], X[:, Dc : Dc + Dl], X[:, Dc + Dl :]
-    s0_dead = not ctx.lights.has_area
-    cam_ = ctx.camera
-    raster = np.column_stack([Uc[:, 0] * cam_.width, Uc[:, 1] * cam_.height])
-    cam = camera_subpaths(ctx, raster, Uc, depth + 1)
-    lp = light_subpaths(ctx, Ul, depth)
-    lum = np.zeros((X.shape[0], max_depth + 1))
-    for s in range(1 if s0_dead else 0, max_depth + 1):
-        t = depth + 1 - s
-        m = (t >= 1) & ~((s == 1) & (t == 1)) & ((depth > 1) | (s == 0))
-        if not np.any(m):
-            continue
-        c = connect(ctx, cam, lp, np.full(X.shape[0], s), np.where(m, t, 0), Un[:, 1:4])
-        lum[:, s] = np.where(m, c.L @ LUMINANCE, 0.0)
-    return lum
+    lay = one_strategy(max_depth)
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    depth = np.asarray(depth, dtype=np.int64)
+    raster, cam, lp = _subpaths(ctx, X, lay, depth + 1, depth)
+    s = np.arange(max_depth + 1, dtype=np.int64)[None, :]
+    t = depth[:, None] + 1 - s
+    live = (t >= 1) & ~((s == 1) & (t == 1)) & ((depth[:, None] > 1) | (s == 0))
+    if not ctx.lights.has_area:  # s = 0 cannot contribute: never evaluated
+        live[:, 0] = False
+    S = np.ascontiguousarray(np.broadcast_to(s, t.shape))
+    own = ctx.camera.pixel_index(raster[:, 0], raster[:, 1])
+    c = connect(ctx, cam, lp, S, np.where(live, t, 0), X, lay, own)
+    return np.where(live, c.L @ LUMINANCE, 0.0)
 
 
 def bootstrap_contribution(ctx: SceneContext, X: np.ndarray, depth: np.ndarray, max_depth: int
@@ -83,7 +88,7 @@ def bootstrap_contribution(ctx: SceneContext, X: np.ndarray, depth: np.ndarray, 
     X picks, and the luminance of all strategies of that path length combined with
     MIS (a BDPT estimate from the same subpaths, with far less variance, for b)."""
     lum = strategy_luminance(ctx, X, depth, max_depth)
-    Un0 = X[:, camera_dims(max_depth) + light_dims(max_depth)]
+    Un0 = X[:, one_strategy(max_depth).strategy]
     s_pick, _, n_live = choose_strategy(depth, Un0, not ctx.lights.has_area)
     return lum[np.arange(X.shape[0]), s_pick] * n_live, lum.sum(axis=1)
 
@@ -102,7 +107,7 @@ def redraw_strategy(ctx: SceneContext, X: np.ndarray, depth: np.ndarray, max_dep
     total = lum.sum(axis=1)
     s = np.minimum((np.cumsum(lum, axis=1) <= (u[:, :1] * total[:, None])).sum(axis=1),
                    max_depth)  # fmt: skip
-    col = camera_dims(max_depth) + light_dims(max_depth)
+    col = one_strategy(max_depth).strategy
     first = 1 if not ctx.lights.has_area else 0
     _, _, n_live = choose_strategy(depth, X[:, col], first == 1)
     k = (s - first).astype(np.float64)

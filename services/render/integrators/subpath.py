@@ -1,140 +1,277 @@
-"""Camera and light subpaths for bidirectional estimators, vectorized over lanes.
+"""Camera and light subpaths for the bidirectional estimators, as lane kernels.
 
 Vertices follow pbrt-v4's BDPT ``Vertex``: each stores its throughput ``beta``,
 the forward and reverse sampling densities in *area* measure (``pdf_fwd``,
-``pdf_rev``), whether it scatters through a delta lobe, and where it is. All
-subpaths of a batch share padded arrays of shape (n, K, ...); ``count`` (n,) says
-how many entries of each lane are real.
+``pdf_rev``), whether it scatters through a delta lobe, and where it is. The n
+subpaths of a batch are one :class:`Subpaths` record of flat (n, K, ...) arrays;
+``count`` (n,) says how many vertices of each lane are real (only those are
+written: a kernel reads vertex j < count only).
 
-Random numbers come in as whole arrays (the camera and light streams of the
-primary sample space), so that the same code serves BDPT with independent
-samples and the Metropolis samplers with mutated ones:
-
-* camera stream ``(n, 2 + 3 * max_depth)``: film position, then 3 per bounce;
-* light stream ``(n, 5 + 3 * max_depth)``: light choice, position (2),
-  direction (2), then 3 per bounce.
+A walk is wavefront: one Embree ``intersect`` per bounce from Python over the live
+lanes, and one :func:`walk_step` kernel that records the hits and samples the BSDFs.
+Random numbers are read from rows of a sample matrix at the columns of
+:mod:`.layout`, so the same kernels serve BDPT with independent samples and the
+Metropolis samplers with mutated ones.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from .. import bsdfs
-from ..accel import offset_ray_origin
-from ..bsdfs import IMPORTANCE, RADIANCE
-from ..frame import Frame, dot
+from .. import vecmath as vm
+from ..accel import offset_origin, surface
+from ..bsdfs import IMPORTANCE, RADIANCE, bsdf_pdf, bsdf_sample
+from ..camera import camera_pdf_dir, raster_ray
+from ..jit import kernel, lane
+from ..light_lanes import sample_le
 from .common import SceneContext
+from .layout import BounceDim, CameraDim, Layout, LightDim, camera_dims, light_dims
+
+__all__ = ["CAMERA", "LIGHT", "SURFACE", "Subpaths", "camera_dims", "camera_subpaths",
+           "light_dims", "light_subpaths", "trace_camera", "trace_light"]  # fmt: skip
 
 CAMERA = 0
 LIGHT = 1
 SURFACE = 2
 
 
-def camera_dims(max_depth: int) -> int:
-    return 2 + 3 * max_depth
-
-
-def light_dims(max_depth: int) -> int:
-    return 5 + 3 * max_depth
-
-
-@dataclass
-class Subpaths:
-    """Padded vertex arrays for n subpaths of up to K vertices."""
+class Subpaths(NamedTuple):
+    """Flat vertex records of n subpaths of up to K vertices."""
 
     kind: np.ndarray  # (n, K) int8: CAMERA, LIGHT or SURFACE
-    p: np.ndarray  # (n, K, 3) position
-    ng: np.ndarray  # (n, K, 3) geometric normal (zero: not on a surface)
-    ns: np.ndarray  # (n, K, 3) shading normal
-    wo: np.ndarray  # (n, K, 3) unit direction toward the previous vertex
-    beta: np.ndarray  # (n, K, 3) throughput up to and including this vertex
-    pdf_fwd: np.ndarray  # (n, K) area density of sampling this vertex from its predecessor
-    pdf_rev: np.ndarray  # (n, K) area density of sampling it from its successor
+    p: np.ndarray  # (n, K, 3) float64 position
+    ng: np.ndarray  # (n, K, 3) float64 geometric normal (zero: not on a surface)
+    ns: np.ndarray  # (n, K, 3) float64 shading normal
+    wo: np.ndarray  # (n, K, 3) float64 unit direction toward the previous vertex
+    beta: np.ndarray  # (n, K, 3) float64 throughput up to and including this vertex
+    pdf_fwd: np.ndarray  # (n, K) float64 area density of sampling it from its predecessor
+    pdf_rev: np.ndarray  # (n, K) float64 area density of sampling it from its successor
     delta: np.ndarray  # (n, K) bool: scatters through a delta lobe
     mid: np.ndarray  # (n, K) int32 material id (surface vertices)
     light: np.ndarray  # (n, K) int32 area light id of the surface, or light id (LIGHT)
     count: np.ndarray  # (n,) int64 number of valid vertices
     delta_light: np.ndarray  # (n,) bool: vertex 0 is a point or spot light (light paths)
 
-    @staticmethod
-    def empty(n: int, K: int) -> Subpaths:
-        z3 = np.zeros((n, K, 3))
-        return Subpaths(
-            kind=np.full((n, K), SURFACE, np.int8), p=z3.copy(), ng=z3.copy(), ns=z3.copy(),
-            wo=z3.copy(), beta=z3.copy(), pdf_fwd=np.zeros((n, K)), pdf_rev=np.zeros((n, K)),
-            delta=np.zeros((n, K), bool), mid=np.zeros((n, K), np.int32),
-            light=np.full((n, K), -1, np.int32), count=np.zeros(n, np.int64),
-            delta_light=np.zeros(n, bool),
-        )  # fmt: skip
+
+def _subpaths(n: int, K: int) -> Subpaths:
+    e = np.empty
+    return Subpaths(e((n, K), np.int8), e((n, K, 3)), e((n, K, 3)), e((n, K, 3)),
+                    e((n, K, 3)), e((n, K, 3)), e((n, K)), e((n, K)), e((n, K), bool),
+                    e((n, K), np.int32), e((n, K), np.int32), np.zeros(n, np.int64),
+                    np.zeros(n, bool))  # fmt: skip
 
 
-def convert_density(pdf: np.ndarray, p_from: np.ndarray, p_to: np.ndarray, ng_to: np.ndarray):
-    """Solid-angle pdf at p_from -> area density at p_to (cosine only on surfaces)."""
-    w = p_to - p_from
-    d2 = dot(w, w)
-    inv_d2 = 1.0 / np.maximum(d2, 1e-300)
-    cos = np.abs(dot(ng_to, w)) * np.sqrt(inv_d2)
-    on_surface = dot(ng_to, ng_to) > 0
-    return pdf * np.where(on_surface, cos, 1.0) * inv_d2
+class Rays(NamedTuple):
+    """The walk's loop state: one row per live lane (compacted after every bounce)."""
+
+    lane: np.ndarray  # (k,) int64 subpath the ray extends
+    o32: np.ndarray  # (k, 3) float32 offset origin, for Embree
+    d32: np.ndarray  # (k, 3) float32 direction, for Embree
+    d: np.ndarray  # (k, 3) float64 unit direction
+    beta: np.ndarray  # (k, 3) float64 throughput of the vertex the ray will hit
+    pdf: np.ndarray  # (k,) float64 solid-angle pdf of d (0: delta)
 
 
-def shading_correction(ns, ng, wo, wi) -> np.ndarray:
+def _rays(n: int) -> Rays:
+    e = np.empty
+    return Rays(e(n, np.int64), e((n, 3), np.float32), e((n, 3), np.float32), e((n, 3)),
+                e((n, 3)), e(n))  # fmt: skip
+
+
+@lane
+def _put(a, i, v):
+    a[i, 0], a[i, 1], a[i, 2] = v[0], v[1], v[2]
+
+
+@lane
+def _put2(a, i, j, v):
+    a[i, j, 0], a[i, j, 1], a[i, j, 2] = v[0], v[1], v[2]
+
+
+@lane
+def row2(a, i, j):
+    """Vertex j of lane i of an (n, K, 3) array as a tuple."""
+    return (a[i, j, 0], a[i, j, 1], a[i, j, 2])
+
+
+@lane
+def convert_density(pdf, p_from, p_to, ng_to):
+    """Solid-angle pdf at p_from -> area density at p_to (the cosine only on surfaces,
+    i.e. where ng_to is not zero)."""
+    w = vm.sub(p_to, p_from)
+    inv_d2 = 1.0 / max(vm.dot(w, w), 1e-300)
+    if vm.dot(ng_to, ng_to) > 0.0:
+        pdf *= abs(vm.dot(ng_to, w)) * np.sqrt(inv_d2)
+    return pdf * inv_d2
+
+
+@lane
+def shading_correction(ns, ng, wo, wi):
     """pbrt-v3's adjoint correction for shading normals in importance transport."""
-    num = np.abs(dot(wo, ns)) * np.abs(dot(wi, ng))
-    den = np.abs(dot(wo, ng)) * np.abs(dot(wi, ns))
-    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    den = abs(vm.dot(wo, ng)) * abs(vm.dot(wi, ns))
+    if not (den > 0.0):
+        return 0.0
+    return abs(vm.dot(wo, ns)) * abs(vm.dot(wi, ng)) / den
 
 
-def random_walk(ctx: SceneContext, path: Subpaths, o, d, beta, pdf_dir, start: int,
-                limit: np.ndarray, U: np.ndarray, mode: int) -> None:  # fmt: skip
-    """Extend ``path`` from vertex ``start - 1`` along rays (o, d) until each lane
-    has ``limit`` vertices or its walk ends. U: (n, 3 * bounces) uniforms."""
-    mt = ctx.scene.materials
-    # ---- loop state (rows = live lanes) ------------------------------------------
-    lane = np.nonzero(path.count < limit)[0]  # (k,) live lanes
-    o, d, beta, pdf_fwd = o[lane], d[lane], beta[lane], pdf_dir[lane]
-    # -------------------------------------------------------------------------------
-    for b in range(path.p.shape[1] - start):
-        if lane.size == 0:
-            break
-        v = start + b
-        hit = ctx.accel.intersect(o, d)
-        ok = hit.valid
-        lane, d, beta, pdf_fwd = lane[ok], d[ok], beta[ok], pdf_fwd[ok]
-        prev_p = path.p[:, v - 1][lane]
-        p, ng, ns = hit.p[ok], hit.ng[ok], hit.ns[ok]
-        path.kind[:, v][lane] = SURFACE
-        path.p[:, v][lane], path.ng[:, v][lane], path.ns[:, v][lane] = p, ng, ns
-        path.wo[:, v][lane] = -d
-        path.beta[:, v][lane] = beta
-        path.mid[:, v][lane] = mid = hit.material[ok]
-        path.light[:, v][lane] = hit.light[ok]
-        path.pdf_fwd[:, v][lane] = convert_density(pdf_fwd, prev_p, p, ng)
-        path.count[lane] = v + 1
-        go = path.count[lane] < limit[lane]
-        lane, d, beta, p, ng, ns, mid = lane[go], d[go], beta[go], p[go], ng[go], ns[go], mid[go]
-        if lane.size == 0:
-            break
-        frame = Frame(ns)
-        wo_l = frame.to_local(-d)
-        u = U[lane, 3 * b : 3 * b + 3]
-        bs = bsdfs.sample(mt, mid, wo_l, u[:, 0], u[:, 1:3], mode)
-        wi = frame.to_world(bs.wi)
-        pdf_rev = np.where(bs.delta, 0.0, bsdfs.pdf(mt, mid, bs.wi, wo_l))
-        weight = bs.weight
+@lane
+def _vertex(V, i, j, kind, p, ng, ns, wo, beta, pdf_fwd, mid, light):
+    V.kind[i, j], V.pdf_fwd[i, j], V.pdf_rev[i, j], V.delta[i, j] = kind, pdf_fwd, 0.0, False
+    V.mid[i, j], V.light[i, j] = mid, light
+    _put2(V.p, i, j, p)
+    _put2(V.ng, i, j, ng)
+    _put2(V.ns, i, j, ns)
+    _put2(V.wo, i, j, wo)
+    _put2(V.beta, i, j, beta)
+
+
+@lane
+def _ray(R, k, lane_, o, d, beta, pdf):
+    R.lane[k], R.pdf[k] = lane_, pdf
+    _put(R.o32, k, o)
+    _put(R.d32, k, d)
+    _put(R.d, k, d)
+    _put(R.beta, k, beta)
+
+
+@kernel
+def start_camera(cam, forward, raster, limit, V, R, counts):
+    """Vertex 0 (the pinhole) of every camera subpath, and the primary rays of the
+    lanes whose limit allows a second vertex. counts[0] out: rays in R."""
+    zero, one = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
+    o = (cam.o[0], cam.o[1], cam.o[2])
+    k = 0
+    for i in range(raster.shape[0]):
+        _vertex(V, i, 0, CAMERA, o, zero, forward, zero, one, 0.0, 0, -1)
+        V.count[i], V.delta_light[i] = 1, False
+        if limit[i] < 2:
+            continue
+        d = raster_ray(cam, raster[i, 0], raster[i, 1])
+        _ray(R, k, i, o, d, one, camera_pdf_dir(cam, d))
+        k += 1
+    counts[0] = k
+
+
+@kernel
+def start_light(ld, X, lay, limit, V, R, counts):
+    """Vertex 0 (a point on a light, sample_le) of every light subpath with limit > 0,
+    and its emitted ray where a second vertex is allowed. counts[0] out: rays in R."""
+    c = lay.light
+    k = 0
+    for i in range(X.shape[0]):
+        V.count[i], V.delta_light[i] = 0, False
+        if limit[i] < 1 or ld.alias_prob.shape[0] == 0:
+            continue
+        p, n_l, d, Le, pdf_pos, pdf_dir, delta_pos, light = sample_le(
+            ld, X[i, c + LightDim.SELECT], X[i, c + LightDim.POS_U0],
+            X[i, c + LightDim.POS_U1], X[i, c + LightDim.DIR_U0], X[i, c + LightDim.DIR_U1],
+        )  # fmt: skip
+        _vertex(V, i, 0, LIGHT, p, n_l, n_l, (0.0, 0.0, 0.0), Le, pdf_pos, 0, light)
+        V.delta_light[i] = delta_pos
+        if not (pdf_pos > 0.0 and pdf_dir > 0.0 and vm.max3(Le) > 0.0):
+            continue
+        V.count[i] = 1
+        if limit[i] < 2:
+            continue
+        cos = 1.0 if delta_pos else abs(vm.dot(n_l, d))
+        beta = vm.scale(Le, cos / (pdf_pos * pdf_dir))
+        n_safe = n_l if vm.dot(n_l, n_l) > 0.0 else (0.0, 0.0, 1.0)
+        o = p if delta_pos else offset_origin(p, n_safe, d)
+        _ray(R, k, i, o, d, beta, pdf_dir)
+        k += 1
+    counts[0] = k
+
+
+@kernel
+def walk_step(geo, mat, X, col, mode, limit, prim, hu, hv, P, Q, V, counts):
+    """Record Embree's hits (prim, hu, hv) of the rays P as new vertices of V, and
+    sample the next direction of every lane that may grow, into Q (compacted).
+    col: the first bounce column of X; counts[0] out: rays in Q."""
+    nq = 0
+    for j in range(prim.shape[0]):
+        k = prim[j]
+        if k < 0 or geo.degenerate[k]:
+            continue
+        i = P.lane[j]
+        v = V.count[i]
+        d, beta = vm.row(P.d, j), vm.row(P.beta, j)
+        p, ng, ns = surface(geo, k, float(hu[j]), float(hv[j]))
+        p_prev = row2(V.p, i, v - 1)
+        m = geo.material[k]
+        pdf_fwd = convert_density(P.pdf[j], p_prev, p, ng)
+        _vertex(V, i, v, SURFACE, p, ng, ns, vm.neg(d), beta, pdf_fwd, m, geo.light[k])
+        V.count[i] = v + 1
+        if v + 1 >= limit[i]:
+            continue
+        b = col + BounceDim.COUNT * (v - 1)
+        s, t = vm.coordinate_system(ns)
+        wo = vm.to_local(s, t, ns, vm.neg(d))
+        wi, _, pdf, weight, delta, _, _, valid = bsdf_sample(
+            mat, m, wo, X[i, b], X[i, b + 1], X[i, b + 2], mode
+        )
+        wi_w = vm.to_world(s, t, ns, wi)
         if mode == IMPORTANCE:
-            weight = weight * shading_correction(ns, ng, -d, wi)[:, None]
-        path.delta[:, v][lane] = bs.delta
-        path.pdf_rev[:, v - 1][lane] = convert_density(pdf_rev, p, path.p[:, v - 1][lane],
-                                                    path.ng[:, v - 1][lane])  # fmt: skip
-        alive = bs.valid & (weight.max(axis=1) > 0)
-        beta = beta * weight
-        pdf_fwd = np.where(bs.delta, 0.0, bs.pdf)
-        sel = alive
-        lane, beta, pdf_fwd, wi = lane[sel], beta[sel], pdf_fwd[sel], wi[sel]
-        o, d = offset_ray_origin(p[sel], ng[sel], wi), wi
+            weight = vm.scale(weight, shading_correction(ns, ng, vm.neg(d), wi_w))
+        V.delta[i, v] = delta
+        pdf_rev = 0.0 if delta else bsdf_pdf(mat, m, wi, wo)
+        V.pdf_rev[i, v - 1] = convert_density(pdf_rev, p, p_prev, row2(V.ng, i, v - 1))
+        if not (valid and vm.max3(weight) > 0.0):
+            continue
+        _ray(Q, nq, i, offset_origin(p, ng, wi_w), wi_w, vm.mul(beta, weight),
+             0.0 if delta else pdf)  # fmt: skip
+        nq += 1
+    counts[0] = nq
+
+
+def _walk(ctx: SceneContext, V: Subpaths, P: Rays, k: int, X: np.ndarray, col: int,
+          mode: int, limit: np.ndarray) -> None:  # fmt: skip
+    """Extend V along the k rays of P until every lane reached its limit or missed."""
+    accel = ctx.accel
+    mat, geo = ctx.scene.materials.kernel_data, accel.geo
+    Q = _rays(P.lane.shape[0])
+    counts = np.zeros(1, np.int64)
+    while k:
+        hit = accel.run(P.o32[:k], P.d32[:k], None, "INTERSECT")
+        walk_step(geo, mat, X, col, mode, limit, hit["primID"], hit["u"], hit["v"],  # type: ignore[index]
+                  P, Q, V, counts)  # fmt: skip
+        k = int(counts[0])
+        P, Q = Q, P
+
+
+def trace_camera(ctx: SceneContext, raster: np.ndarray, X: np.ndarray, lay: Layout,
+                 limit: np.ndarray) -> Subpaths:  # fmt: skip
+    """Camera subpaths of up to ``limit`` (n,) int64 vertices (the camera included)
+    through raster (n, 2) float64 film points; X: (n, lay.dims) samples."""
+    n = raster.shape[0]
+    V = _subpaths(n, max(int(limit.max()) if n else 1, 1))
+    R = _rays(n)
+    counts = np.zeros(1, np.int64)
+    start_camera(ctx.camera.data, _forward(ctx), raster, limit, V, R, counts)
+    _walk(ctx, V, R, int(counts[0]), X, lay.camera + CameraDim.BOUNCES, RADIANCE, limit)
+    return V
+
+
+def trace_light(ctx: SceneContext, X: np.ndarray, lay: Layout, limit: np.ndarray) -> Subpaths:
+    """Light subpaths of up to ``limit`` (n,) int64 vertices (the light included);
+    X: (n, lay.dims) samples."""
+    n = X.shape[0]
+    V = _subpaths(n, max(int(limit.max()) if n else 1, 1))
+    R = _rays(n)
+    counts = np.zeros(1, np.int64)
+    start_light(ctx.lights.kernel_data, X, lay, limit, V, R, counts)
+    _walk(ctx, V, R, int(counts[0]), X, lay.light + LightDim.BOUNCES, IMPORTANCE, limit)
+    return V
+
+
+def _forward(ctx: SceneContext) -> tuple[float, float, float]:
+    f = ctx.camera.forward
+    return (float(f[0]), float(f[1]), float(f[2]))
+
+
+def _limits(limit: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(limit, dtype=np.int64)
 
 
 def camera_subpaths(ctx: SceneContext, raster: np.ndarray, U: np.ndarray, limit: np.ndarray
@@ -142,50 +279,15 @@ def camera_subpaths(ctx: SceneContext, raster: np.ndarray, U: np.ndarray, limit:
     """Camera subpaths with up to ``limit`` (n,) vertices (the camera included).
 
     raster: (n, 2) continuous film positions in pixels; U: (n, camera_dims) uniforms
-    whose first two columns made ``raster`` (the bounces use U[:, 2:]).
-    """
-    n = raster.shape[0]
-    K = int(limit.max()) if n else 1
-    path = Subpaths.empty(n, K)
-    cam = ctx.camera
-    o, d = cam.rays_from_raster(raster[:, 0], raster[:, 1])
-    path.kind[:, 0] = CAMERA
-    path.p[:, 0] = o
-    path.ns[:, 0] = cam.forward
-    path.beta[:, 0] = 1.0
-    path.count[:] = 1
-    pdf_dir = cam.pdf_direction(d)
-    random_walk(ctx, path, o, d, np.ones((n, 3)), pdf_dir, 1, limit, U[:, 2:], RADIANCE)
-    return path
+    (the camera block of :mod:`.layout`; the bounces use U[:, 2:])."""
+    U = np.ascontiguousarray(U, dtype=np.float64)
+    lay = Layout(0, 0, 0, 0, -1, U.shape[1])
+    raster = np.ascontiguousarray(raster, dtype=np.float64)
+    return trace_camera(ctx, raster, U, lay, _limits(limit))
 
 
 def light_subpaths(ctx: SceneContext, U: np.ndarray, limit: np.ndarray) -> Subpaths:
-    """Light subpaths with up to ``limit`` (n,) vertices (the light vertex included)."""
-    n = U.shape[0]
-    K = max(int(limit.max()) if n else 1, 1)
-    path = Subpaths.empty(n, K)
-    if ctx.lights.empty:  # no emitter: every light subpath is empty
-        return path
-    active = limit > 0
-    es = ctx.lights.sample_le(U[:, 0], U[:, 1:3], U[:, 3:5])
-    path.kind[:, 0] = LIGHT
-    path.p[:, 0], path.ng[:, 0], path.ns[:, 0] = es.p, es.n, es.n
-    path.light[:, 0] = es.light
-    path.beta[:, 0] = es.Le
-    path.pdf_fwd[:, 0] = es.pdf_pos
-    path.delta_light[:] = es.delta_pos
-    ok = active & (es.pdf_pos > 0) & (es.pdf_dir > 0) & (es.Le.max(axis=1) > 0)
-    path.count[ok] = 1
-    cos = np.where(es.delta_pos, 1.0, np.abs(dot(es.n, es.d)))
-    denom = np.where(ok, es.pdf_pos * es.pdf_dir, 1.0)
-    beta = es.Le * (cos / denom)[:, None]
-    o = np.where(es.delta_pos[:, None], es.p, offset_ray_origin(es.p, _safe_n(es.n), es.d))
-    lim = np.where(ok, limit, 0)
-    random_walk(ctx, path, o, es.d, beta, es.pdf_dir, 1, lim, U[:, 5:], IMPORTANCE)
-    return path
-
-
-def _safe_n(n: np.ndarray) -> np.ndarray:
-    """Normals for offsetting; point lights have none (any unit vector will do)."""
-    zero = dot(n, n) == 0
-    return np.where(zero[:, None], np.array([0.0, 0.0, 1.0]), n)
+    """Light subpaths with up to ``limit`` (n,) vertices (the light vertex included);
+    U: (n, light_dims) uniforms (the light block of :mod:`.layout`)."""
+    U = np.ascontiguousarray(U, dtype=np.float64)
+    return trace_light(ctx, U, Layout(0, 0, 0, 0, -1, U.shape[1]), _limits(limit))
