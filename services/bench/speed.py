@@ -3,7 +3,8 @@
 Tables (markdown on stdout, and ``--out DIR/speed.md`` + ``speed.json``):
 
 1. pt on cornell and door, 1 and 2 workers: path vertices/s, samples/s, rays/s and the
-   share of worker time inside embreex (counts['embree_seconds'] / counts['seconds']).
+   share of worker time inside embreex (counts['embree_seconds'] / counts['seconds']);
+   1b. the same for bdpt on door and a Mitsuba XML scene with glass (``--bdpt-scenes``).
 2. pssmlt and mmlt on cornell and door, 1 and 2 workers: mutations/s (chain phase only,
    bootstrap excluded), acceptance, Embree share.
 3. samples/s of our pt against Mitsuba 3's llvm_ad_rgb ``path`` on the same exported XML
@@ -33,30 +34,37 @@ from mltfarm.services.render import kernel
 from .runner import Pool, render_for_budget
 
 
+# A Mitsuba XML scene with a glass sphere and a mirror (the repository's reference scene).
+GLASS_XML = Path(__file__).resolve().parents[2] / "tests" / "reference" / "glass_mirror.xml"
+
+
 def _scene(name: str) -> Any:
     return kernel.load_job_scene(name)
 
 
 def pt_table(
-    scenes: list[str], workers: list[int], seconds: float, res: tuple | None
-) -> list[dict]:
+    scenes: list[str], workers: list[int], seconds: float, res: tuple | None,
+    integrator: str = "pt",
+) -> list[dict]:  # fmt: skip
+    """Throughput of a sampled integrator (pt or bdpt) for a time budget."""
     rows = []
     for name in scenes:
         scene = _scene(name)
         for nw in workers:
-            s = kernel.RenderSettings(integrator="pt", seed=1, width=res and res[0],
+            s = kernel.RenderSettings(integrator=integrator, seed=1, width=res and res[0],
                                       height=res and res[1])  # fmt: skip
             with Pool(nw, inline=False) as pool:
                 pool.warm(scene, s)
                 r = render_for_budget(pool, scene, s, seconds)
             c, t = r.counts, r.timing
             h, w = r.image.shape[:2]
-            rows.append({"scene": name, "workers": nw, "res": f"{w}x{h}",
+            rows.append({"scene": Path(name).stem, "integrator": integrator, "workers": nw,
+                         "res": f"{w}x{h}",
                          "wall_s": r.wall_seconds, "samples_per_s": c["samples"] / r.wall_seconds,
                          "vertices_per_s": t["vertices_per_second"],
                          "rays_per_s": t["rays_per_second"], "embree_share": t["embree_share"],
                          "nonfinite": c.get("nonfinite", 0.0)})  # fmt: skip
-            print(f"  pt {name} x{nw}: {rows[-1]}", file=sys.stderr, flush=True)
+            print(f"  {integrator} {name} x{nw}: {rows[-1]}", file=sys.stderr, flush=True)
     return rows
 
 
@@ -269,8 +277,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--only",
         nargs="+",
-        choices=["pt", "mlt", "mitsuba", "mesh", "equal"],
-        default=["pt", "mlt", "mitsuba", "mesh", "equal"],
+        choices=["pt", "bdpt", "mlt", "mitsuba", "mesh", "equal"],
+        default=["pt", "bdpt", "mlt", "mitsuba", "mesh", "equal"],
+    )
+    p.add_argument(
+        "--bdpt-scenes",
+        nargs="+",
+        default=["door", str(GLASS_XML)],
+        help="bdpt throughput scenes (default: door and a Mitsuba XML with glass)",
     )
     p.add_argument("--out", type=Path)
     a = p.parse_args(argv)
@@ -281,6 +295,8 @@ def main(argv: list[str] | None = None) -> int:
     nw_max = max(a.workers)
     steps = [("pt", "1. pt throughput and Embree share (issue 2)",
               lambda: pt_table(a.scenes, a.workers, a.seconds, res)),
+             ("bdpt", "1b. bdpt throughput and Embree share (issue 13)",
+              lambda: pt_table(a.bdpt_scenes, a.workers, a.seconds, res, "bdpt")),
              ("mlt", "2. MLT mutations/s (issue 3)",
               lambda: mlt_table(a.scenes, a.workers, a.seconds, res)),
              ("mitsuba", f"3. pt vs Mitsuba 3 llvm_ad_rgb path, {nw_max} workers (issue 2)",

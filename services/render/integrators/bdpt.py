@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..film import Film
+from ..film import Film, deposit
 from ..jit import kernel
 from ..streams import uniform
 from .common import SceneContext
 from .connect import connect
 from .layout import CameraDim, Layout, all_strategies
 from .path import PathStats
-from .subpath import trace_camera, trace_light
+from .subpath import trace_both
 
 BATCH = 4096  # lanes per batch: the vertex and connection records take ~10 KB a lane
 
@@ -76,8 +76,8 @@ def contributions(ctx: SceneContext, raster: np.ndarray, X: np.ndarray, lay: Lay
     n = raster.shape[0]
     raster = np.ascontiguousarray(raster, dtype=np.float64)
     X = np.ascontiguousarray(X, dtype=np.float64)
-    cam = trace_camera(ctx, raster, X, lay, np.full(n, max_depth + 1, np.int64))
-    lp = trace_light(ctx, X, lay, np.full(n, max_depth, np.int64))
+    cam, lp = trace_both(ctx, raster, X, lay, np.full(n, max_depth + 1, np.int64),
+                         np.full(n, max_depth, np.int64))  # fmt: skip
     own = ctx.camera.pixel_index(raster[:, 0], raster[:, 1])
     s, t = strategy_table(ctx, max_depth)
     S = np.ascontiguousarray(np.broadcast_to(s, (n, s.size)))
@@ -86,12 +86,21 @@ def contributions(ctx: SceneContext, raster: np.ndarray, X: np.ndarray, lay: Lay
     return c.pixel, c.L, int(cam.count.sum() + lp.count.sum())
 
 
-def splat(film: Film, pixel: np.ndarray, C: np.ndarray, scale: np.ndarray | None = None) -> None:
-    """Add (n, m) splats to the film, optionally scaled per lane by scale (n,)."""
-    if scale is not None:
-        C = C * scale[:, None, None]
-    live = pixel >= 0
-    film.add(pixel[live], C[live])
+@kernel
+def _splat(sums, stats, pixel, C):
+    """Deposit C[i, j] at pixel[i, j] for every pixel[i, j] >= 0 (lane order)."""
+    for i in range(pixel.shape[0]):
+        for j in range(pixel.shape[1]):
+            if pixel[i, j] >= 0:
+                deposit(sums, stats, pixel[i, j], C[i, j, 0], C[i, j, 1], C[i, j, 2])
+
+
+def splat(film: Film, pixel: np.ndarray, C: np.ndarray) -> None:
+    """Add the (n, m) splats pixel (int64, -1: none), C (n, m, 3) to the film."""
+    if pixel.size and pixel.max() >= film.sums.shape[0]:
+        raise IndexError("splat outside the film")
+    c = np.ascontiguousarray
+    _splat(film.sums, film.stats, c(pixel, dtype=np.int64), c(C, dtype=np.float64))
 
 
 @kernel

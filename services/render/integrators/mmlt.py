@@ -15,7 +15,7 @@ from ..frame import LUMINANCE
 from .common import SceneContext
 from .connect import connect
 from .layout import CameraDim, Layout, one_strategy
-from .subpath import Subpaths, trace_camera, trace_light
+from .subpath import Subpaths, trace_both
 
 
 def dims(max_depth: int) -> int:
@@ -29,8 +29,9 @@ def _subpaths(ctx: SceneContext, X: np.ndarray, lay: Layout, t: np.ndarray, s: n
     X = np.ascontiguousarray(X, dtype=np.float64)
     raster = np.column_stack([X[:, lay.camera + CameraDim.FILM_X] * cam.width,
                               X[:, lay.camera + CameraDim.FILM_Y] * cam.height])  # fmt: skip
-    c = trace_camera(ctx, raster, X, lay, np.ascontiguousarray(t, dtype=np.int64))
-    return raster, c, trace_light(ctx, X, lay, np.ascontiguousarray(s, dtype=np.int64))
+    c = np.ascontiguousarray
+    cam, lp = trace_both(ctx, raster, X, lay, c(t, dtype=np.int64), c(s, dtype=np.int64))
+    return raster, cam, lp
 
 
 def choose_strategy(depth: np.ndarray, u: np.ndarray, s0_dead: bool

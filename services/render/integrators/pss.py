@@ -57,11 +57,18 @@ def uniforms(keys: np.ndarray, counter: int, dims: int, first: int = 0, count: i
     """(n, count) float64 uniforms in [0, 1): columns [first, first + count) of block
     ``counter`` (``dims`` numbers per block) of each stream."""
     count = dims - first if count is None else count
-    with np.errstate(over="ignore"):
-        cols = np.arange(first, first + count, dtype=np.uint64)
-        pos = np.uint64(counter) * np.uint64(dims) + cols
-        x = mix64(keys[:, None] + (pos[None, :] + np.uint64(1)) * GOLDEN)
-    return (x >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+    keys = np.ascontiguousarray(keys, dtype=np.uint64).reshape(-1)
+    out = np.empty((keys.shape[0], count))
+    _uniform_lanes(keys, np.uint64(counter) * np.uint64(dims) + np.uint64(first), out)
+    return out
+
+
+@kernel
+def _uniform_lanes(keys, pos0, out):
+    """out[i, j] = uniform(keys[i], pos0 + j) (the lanes' own streams.uniform)."""
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            out[i, j] = uniform(keys[i], pos0 + np.uint64(j))
 
 
 def wrap01(x: np.ndarray) -> np.ndarray:

@@ -8,7 +8,8 @@ subpaths of a batch are one :class:`Subpaths` record of flat (n, K, ...) arrays;
 written: a kernel reads vertex j < count only).
 
 A walk is wavefront: one Embree ``intersect`` per bounce from Python over the live
-lanes, and one :func:`walk_step` kernel that records the hits and samples the BSDFs.
+lanes of both kinds (camera and light subpaths walk together, :func:`trace`), and one
+:func:`walk_step` kernel that records the hits and samples the BSDFs.
 Random numbers are read from rows of a sample matrix at the columns of
 :mod:`.layout`, so the same kernels serve BDPT with independent samples and the
 Metropolis samplers with mutated ones.
@@ -30,7 +31,8 @@ from .common import SceneContext
 from .layout import BounceDim, CameraDim, Layout, LightDim, camera_dims, light_dims
 
 __all__ = ["CAMERA", "LIGHT", "SURFACE", "Subpaths", "camera_dims", "camera_subpaths",
-           "light_dims", "light_subpaths", "trace_camera", "trace_light"]  # fmt: skip
+           "light_dims", "light_subpaths", "trace", "trace_both", "trace_camera",
+           "trace_light"]  # fmt: skip
 
 CAMERA = 0
 LIGHT = 1
@@ -138,11 +140,12 @@ def _ray(R, k, lane_, o, d, beta, pdf):
 
 @kernel
 def start_camera(cam, forward, raster, limit, V, R, counts):
-    """Vertex 0 (the pinhole) of every camera subpath, and the primary rays of the
-    lanes whose limit allows a second vertex. counts[0] out: rays in R."""
+    """Vertex 0 (the pinhole) of camera subpaths i < raster.shape[0] (rows i of V), and
+    the primary rays of the lanes whose limit allows a second vertex, appended to R at
+    counts[0] (updated)."""
     zero, one = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
     o = (cam.o[0], cam.o[1], cam.o[2])
-    k = 0
+    k = counts[0]
     for i in range(raster.shape[0]):
         _vertex(V, i, 0, CAMERA, o, zero, forward, zero, one, 0.0, 0, -1)
         V.count[i], V.delta_light[i] = 1, False
@@ -155,40 +158,44 @@ def start_camera(cam, forward, raster, limit, V, R, counts):
 
 
 @kernel
-def start_light(ld, X, lay, limit, V, R, counts):
-    """Vertex 0 (a point on a light, sample_le) of every light subpath with limit > 0,
-    and its emitted ray where a second vertex is allowed. counts[0] out: rays in R."""
+def start_light(ld, X, lay, limit, row0, V, R, counts):
+    """Vertex 0 (a point on a light, sample_le) of light subpath i (row row0 + i of V)
+    for every row i of X with limit[row0 + i] > 0, and its emitted ray where a second
+    vertex is allowed, appended to R at counts[0] (updated)."""
     c = lay.light
-    k = 0
+    k = counts[0]
     for i in range(X.shape[0]):
-        V.count[i], V.delta_light[i] = 0, False
-        if limit[i] < 1 or ld.alias_prob.shape[0] == 0:
+        r = row0 + i
+        V.count[r], V.delta_light[r] = 0, False
+        if limit[r] < 1 or ld.alias_prob.shape[0] == 0:
             continue
         p, n_l, d, Le, pdf_pos, pdf_dir, delta_pos, light = sample_le(
             ld, X[i, c + LightDim.SELECT], X[i, c + LightDim.POS_U0],
             X[i, c + LightDim.POS_U1], X[i, c + LightDim.DIR_U0], X[i, c + LightDim.DIR_U1],
         )  # fmt: skip
-        _vertex(V, i, 0, LIGHT, p, n_l, n_l, (0.0, 0.0, 0.0), Le, pdf_pos, 0, light)
-        V.delta_light[i] = delta_pos
+        _vertex(V, r, 0, LIGHT, p, n_l, n_l, (0.0, 0.0, 0.0), Le, pdf_pos, 0, light)
+        V.delta_light[r] = delta_pos
         if not (pdf_pos > 0.0 and pdf_dir > 0.0 and vm.max3(Le) > 0.0):
             continue
-        V.count[i] = 1
-        if limit[i] < 2:
+        V.count[r] = 1
+        if limit[r] < 2:
             continue
         cos = 1.0 if delta_pos else abs(vm.dot(n_l, d))
         beta = vm.scale(Le, cos / (pdf_pos * pdf_dir))
         n_safe = n_l if vm.dot(n_l, n_l) > 0.0 else (0.0, 0.0, 1.0)
         o = p if delta_pos else offset_origin(p, n_safe, d)
-        _ray(R, k, i, o, d, beta, pdf_dir)
+        _ray(R, k, r, o, d, beta, pdf_dir)
         k += 1
     counts[0] = k
 
 
 @kernel
-def walk_step(geo, mat, X, col, mode, limit, prim, hu, hv, P, Q, V, counts):
+def walk_step(geo, mat, X, n_cam, col_cam, col_light, limit, prim, hu, hv, P, Q, V, counts):
     """Record Embree's hits (prim, hu, hv) of the rays P as new vertices of V, and
-    sample the next direction of every lane that may grow, into Q (compacted).
-    col: the first bounce column of X; counts[0] out: rays in Q."""
+    sample the next direction of every lane that may grow, into Q (compacted). Rows
+    r < n_cam of V are camera subpaths (radiance, X row r, bounces from column
+    col_cam), the others light subpaths (importance, X row r - n_cam, col_light).
+    counts[0] out: rays in Q."""
     nq = 0
     for j in range(prim.shape[0]):
         k = prim[j]
@@ -205,14 +212,16 @@ def walk_step(geo, mat, X, col, mode, limit, prim, hu, hv, P, Q, V, counts):
         V.count[i] = v + 1
         if v + 1 >= limit[i]:
             continue
-        b = col + BounceDim.COUNT * (v - 1)
+        camera = i < n_cam
+        x = i if camera else i - n_cam
+        b = (col_cam if camera else col_light) + BounceDim.COUNT * (v - 1)
         s, t = vm.coordinate_system(ns)
         wo = vm.to_local(s, t, ns, vm.neg(d))
         wi, _, pdf, weight, delta, _, _, valid = bsdf_sample(
-            mat, m, wo, X[i, b], X[i, b + 1], X[i, b + 2], mode
+            mat, m, wo, X[x, b], X[x, b + 1], X[x, b + 2], RADIANCE if camera else IMPORTANCE
         )
         wi_w = vm.to_world(s, t, ns, wi)
-        if mode == IMPORTANCE:
+        if not camera:
             weight = vm.scale(weight, shading_correction(ns, ng, vm.neg(d), wi_w))
         V.delta[i, v] = delta
         pdf_rev = 0.0 if delta else bsdf_pdf(mat, m, wi, wo)
@@ -225,44 +234,64 @@ def walk_step(geo, mat, X, col, mode, limit, prim, hu, hv, P, Q, V, counts):
     counts[0] = nq
 
 
-def _walk(ctx: SceneContext, V: Subpaths, P: Rays, k: int, X: np.ndarray, col: int,
-          mode: int, limit: np.ndarray) -> None:  # fmt: skip
-    """Extend V along the k rays of P until every lane reached its limit or missed."""
+def trace(ctx: SceneContext, raster: np.ndarray | None, X: np.ndarray, lay: Layout,
+          limit_cam: np.ndarray | None, limit_light: np.ndarray | None
+          ) -> tuple[Subpaths | None, Subpaths | None]:  # fmt: skip
+    """Camera subpaths through raster (n, 2) float64 of up to limit_cam (n,) int64
+    vertices (the camera included) and light subpaths of up to limit_light (n,)
+    vertices (the light included), for the samples X (n, lay.dims) float64; either
+    kind may be None (not traced). Both walk together: one Embree call per bounce."""
+    n = X.shape[0]
+    nc = 0 if limit_cam is None else n
+    nl = 0 if limit_light is None else n
+    parts = [a for a in (limit_cam, limit_light) if a is not None]
+    limit = np.ascontiguousarray(np.concatenate(parts), dtype=np.int64)
+    V = _subpaths(nc + nl, max(int(limit.max()) if limit.size else 1, 1))
+    P, Q = _rays(nc + nl), _rays(nc + nl)
+    counts = np.zeros(1, np.int64)
+    if nc:
+        start_camera(ctx.camera.data, _forward(ctx), raster, limit, V, P, counts)
+    if nl:
+        start_light(ctx.lights.kernel_data, X, lay, limit, nc, V, P, counts)
     accel = ctx.accel
     mat, geo = ctx.scene.materials.kernel_data, accel.geo
-    Q = _rays(P.lane.shape[0])
-    counts = np.zeros(1, np.int64)
+    col_cam, col_light = lay.camera + CameraDim.BOUNCES, lay.light + LightDim.BOUNCES
+    k = int(counts[0])
     while k:
         hit = accel.run(P.o32[:k], P.d32[:k], None, "INTERSECT")
-        walk_step(geo, mat, X, col, mode, limit, hit["primID"], hit["u"], hit["v"],  # type: ignore[index]
-                  P, Q, V, counts)  # fmt: skip
+        walk_step(geo, mat, X, nc, col_cam, col_light, limit, hit["primID"], hit["u"],  # type: ignore[index]
+                  hit["v"], P, Q, V, counts)  # type: ignore[index]  # fmt: skip
         k = int(counts[0])
         P, Q = Q, P
+    cam = Subpaths._make(a[:nc] for a in V) if nc else None
+    light = Subpaths._make(a[nc:] for a in V) if nl else None
+    return cam, light
+
+
+def trace_both(ctx: SceneContext, raster: np.ndarray, X: np.ndarray, lay: Layout,
+               limit_cam: np.ndarray, limit_light: np.ndarray
+               ) -> tuple[Subpaths, Subpaths]:  # fmt: skip
+    """:func:`trace` of both kinds (limits: (n,) int64)."""
+    cam, light = trace(ctx, raster, X, lay, limit_cam, limit_light)
+    assert cam is not None and light is not None
+    return cam, light
 
 
 def trace_camera(ctx: SceneContext, raster: np.ndarray, X: np.ndarray, lay: Layout,
                  limit: np.ndarray) -> Subpaths:  # fmt: skip
     """Camera subpaths of up to ``limit`` (n,) int64 vertices (the camera included)
     through raster (n, 2) float64 film points; X: (n, lay.dims) samples."""
-    n = raster.shape[0]
-    V = _subpaths(n, max(int(limit.max()) if n else 1, 1))
-    R = _rays(n)
-    counts = np.zeros(1, np.int64)
-    start_camera(ctx.camera.data, _forward(ctx), raster, limit, V, R, counts)
-    _walk(ctx, V, R, int(counts[0]), X, lay.camera + CameraDim.BOUNCES, RADIANCE, limit)
-    return V
+    cam, _ = trace(ctx, raster, X, lay, limit, None)
+    assert cam is not None
+    return cam
 
 
 def trace_light(ctx: SceneContext, X: np.ndarray, lay: Layout, limit: np.ndarray) -> Subpaths:
     """Light subpaths of up to ``limit`` (n,) int64 vertices (the light included);
     X: (n, lay.dims) samples."""
-    n = X.shape[0]
-    V = _subpaths(n, max(int(limit.max()) if n else 1, 1))
-    R = _rays(n)
-    counts = np.zeros(1, np.int64)
-    start_light(ctx.lights.kernel_data, X, lay, limit, V, R, counts)
-    _walk(ctx, V, R, int(counts[0]), X, lay.light + LightDim.BOUNCES, IMPORTANCE, limit)
-    return V
+    _, light = trace(ctx, None, X, lay, None, limit)
+    assert light is not None
+    return light
 
 
 def _forward(ctx: SceneContext) -> tuple[float, float, float]:
