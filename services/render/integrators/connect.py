@@ -13,6 +13,7 @@ tests them all, and a second kernel drops the blocked ones.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -242,6 +243,15 @@ def drop_blocked(R, n, occluded, pixel, L):
             L[i, j, 0], L[i, j, 1], L[i, j, 2] = 0.0, 0.0, 0.0
 
 
+@lru_cache(maxsize=4)
+def _shadows(r: int) -> Shadows:
+    """Shadow ray buffers reused from call to call (fresh ones cost page faults;
+    connect_lanes writes a ray before drop_blocked reads it)."""
+    e = np.empty
+    return Shadows(e(r, np.int64), e((r, 3), np.float32), e((r, 3), np.float32),
+                   e(r, np.float32))  # fmt: skip
+
+
 def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, S: np.ndarray, T: np.ndarray,
             X: np.ndarray, lay: Layout, own: np.ndarray, mis: bool = True
             ) -> Connections:  # fmt: skip
@@ -250,8 +260,7 @@ def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, S: np.ndarray, T: np
     leaves out the MIS weights."""
     n, m = S.shape
     pixel, L = np.empty((n, m), np.int64), np.empty((n, m, 3))
-    R = Shadows(np.empty(n * m, np.int64), np.empty((n * m, 3), np.float32),
-                np.empty((n * m, 3), np.float32), np.empty(n * m, np.float32))  # fmt: skip
+    R = _shadows(n * m)
     counts = np.zeros(1, np.int64)
     c = np.ascontiguousarray
     connect_lanes(ctx.scene.materials.kernel_data, ctx.lights.kernel_data, ctx.camera.data,

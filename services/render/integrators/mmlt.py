@@ -25,10 +25,10 @@ def dims(max_depth: int) -> int:
 def _subpaths(ctx: SceneContext, X: np.ndarray, lay: Layout, t: np.ndarray, s: np.ndarray
               ) -> tuple[np.ndarray, Subpaths, Subpaths]:  # fmt: skip
     """(raster (n, 2), camera subpaths of t (n,) vertices, light subpaths of s)."""
-    cam = ctx.camera
+    film = ctx.camera
     X = np.ascontiguousarray(X, dtype=np.float64)
-    raster = np.column_stack([X[:, lay.camera + CameraDim.FILM_X] * cam.width,
-                              X[:, lay.camera + CameraDim.FILM_Y] * cam.height])  # fmt: skip
+    raster = np.column_stack([X[:, lay.camera + CameraDim.FILM_X] * film.width,
+                              X[:, lay.camera + CameraDim.FILM_Y] * film.height])  # fmt: skip
     c = np.ascontiguousarray
     cam, lp = trace_both(ctx, raster, X, lay, c(t, dtype=np.int64), c(s, dtype=np.int64))
     return raster, cam, lp

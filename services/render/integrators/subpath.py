@@ -17,6 +17,7 @@ Metropolis samplers with mutated ones.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -53,7 +54,8 @@ class Subpaths(NamedTuple):
     delta: np.ndarray  # (n, K) bool: scatters through a delta lobe
     mid: np.ndarray  # (n, K) int32 material id (surface vertices)
     light: np.ndarray  # (n, K) int32 area light id of the surface, or light id (LIGHT)
-    count: np.ndarray  # (n,) int64 number of valid vertices
+    # (n,) int64 number of valid vertices (shadows tuple.count, as the old dataclass's did)
+    count: np.ndarray  # type: ignore[assignment]
     delta_light: np.ndarray  # (n,) bool: vertex 0 is a point or spot light (light paths)
 
 
@@ -80,6 +82,15 @@ def _rays(n: int) -> Rays:
     e = np.empty
     return Rays(e(n, np.int64), e((n, 3), np.float32), e((n, 3), np.float32), e((n, 3)),
                 e((n, 3)), e(n))  # fmt: skip
+
+
+@lru_cache(maxsize=4)
+def _scratch(n: int, K: int) -> tuple[Subpaths, Rays, Rays]:
+    """Vertex and ray buffers reused from batch to batch (as path.py's): fresh ones cost
+    more in page faults than the walks that fill them (door bootstrap: start_camera
+    spent 2.6 us a lane touching new pages). Every kernel writes a vertex before it
+    reads it; one render at a time per process, as the executors run them."""
+    return _subpaths(n, K), _rays(n), _rays(n)
 
 
 @lane
@@ -235,19 +246,22 @@ def walk_step(geo, mat, X, n_cam, col_cam, col_light, limit, prim, hu, hv, P, Q,
 
 
 def trace(ctx: SceneContext, raster: np.ndarray | None, X: np.ndarray, lay: Layout,
-          limit_cam: np.ndarray | None, limit_light: np.ndarray | None
+          limit_cam: np.ndarray | None, limit_light: np.ndarray | None, scratch: bool = False
           ) -> tuple[Subpaths | None, Subpaths | None]:  # fmt: skip
     """Camera subpaths through raster (n, 2) float64 of up to limit_cam (n,) int64
     vertices (the camera included) and light subpaths of up to limit_light (n,)
     vertices (the light included), for the samples X (n, lay.dims) float64; either
-    kind may be None (not traced). Both walk together: one Embree call per bounce."""
+    kind may be None (not traced). Both walk together: one Embree call per bounce.
+    scratch: the records live in reused buffers, valid until the next scratch trace."""
     n = X.shape[0]
     nc = 0 if limit_cam is None else n
     nl = 0 if limit_light is None else n
     parts = [a for a in (limit_cam, limit_light) if a is not None]
     limit = np.ascontiguousarray(np.concatenate(parts), dtype=np.int64)
-    V = _subpaths(nc + nl, max(int(limit.max()) if limit.size else 1, 1))
-    P, Q = _rays(nc + nl), _rays(nc + nl)
+    K = max(int(limit.max()) if limit.size else 1, 1)
+    V, P, Q = (
+        _scratch(nc + nl, K) if scratch else (_subpaths(nc + nl, K), *_scratch(nc + nl, 1)[1:])
+    )
     counts = np.zeros(1, np.int64)
     if nc:
         start_camera(ctx.camera.data, _forward(ctx), raster, limit, V, P, counts)
@@ -271,8 +285,9 @@ def trace(ctx: SceneContext, raster: np.ndarray | None, X: np.ndarray, lay: Layo
 def trace_both(ctx: SceneContext, raster: np.ndarray, X: np.ndarray, lay: Layout,
                limit_cam: np.ndarray, limit_light: np.ndarray
                ) -> tuple[Subpaths, Subpaths]:  # fmt: skip
-    """:func:`trace` of both kinds (limits: (n,) int64)."""
-    cam, light = trace(ctx, raster, X, lay, limit_cam, limit_light)
+    """:func:`trace` of both kinds (limits: (n,) int64) into the scratch buffers (valid
+    until the next call: the integrators consume them at once)."""
+    cam, light = trace(ctx, raster, X, lay, limit_cam, limit_light, scratch=True)
     assert cam is not None and light is not None
     return cam, light
 
