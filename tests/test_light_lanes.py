@@ -19,7 +19,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from mltfarm.services.render import light_lanes as ll
-from mltfarm.services.render.integrators import connect, mlt_mutations, mlt_path
+from mltfarm.services.render.integrators import connect
 from mltfarm.services.render.lights import LightSampler
 from mltfarm.services.render.scene.compiled import (
     LIGHT_AREA,
@@ -123,23 +123,24 @@ def test_emission_lanes_equal_the_array_api(ls):
 
 
 def test_part2_lanes_agree_with_the_numpy_integrator_code(ls):
-    """pdf_emit_dir / pdf_emit_pos / emitted / sample_emit_dir against connect.py,
-    mlt_path.py and mlt_mutations.py (area, point and spot: the kinds those handle)."""
+    """pdf_emit_dir against connect.py; pdf_emit_pos and emitted against the light table
+    and the array API (mlt's measure calls these lanes itself since issue 13, so its numpy
+    twins are gone); sample_emit_dir against its own pdf (area, point and spot)."""
     rng = np.random.default_rng(3)
     ctx = SimpleNamespace(scene=ls.scene, lights=ls)
     ld = ls.kernel_data
     delta_or_area = np.nonzero(ls.L.kind != LIGHT_CONSTANT)[0]
     light = rng.choice(delta_or_area, N)
-    n_l = np.where((ls.L.kind[light] == LIGHT_AREA)[:, None], unit(rng, N), 0.0)
+    area = ls.L.kind[light] == LIGHT_AREA
+    n_l = np.where(area[:, None], unit(rng, N), 0.0)
     # directions near the spot axes so that both sides of the cutoffs are exercised
     w = unit(rng, N) + 2.0 * ls.L.to_world[light][:, :, 2]
     w /= np.linalg.norm(w, axis=1)[:, None]
     u = rng.random((N, 2))
     pdf_dir = connect._emission_pdf_dir(ctx, light, n_l, w)
-    pdf_pos = mlt_path.light_origin_pdf(ctx, light)
-    em = mlt_path.emitted(ctx, light, n_l, w)
-    p = rng.random((N, 3))
-    _, d_np = mlt_mutations.sample_emit_dir(ctx, light, p, n_l, u)
+    pdf_pos = np.where(area, ls.pmf[light] / np.where(area, ls.L.area[light], 1.0), ls.pmf[light])
+    em = np.where(area[:, None], ls.le_area(light, n_l, w), 0.0)
+    em[~area] = ls.emitted_intensity(light[~area], w[~area])
     assert np.count_nonzero(pdf_dir == 0) > 10 and np.count_nonzero(pdf_dir > 0) > N // 2
     for i in range(N):
         li, n, wi = int(light[i]), t3(n_l[i]), t3(w[i])
@@ -147,7 +148,7 @@ def test_part2_lanes_agree_with_the_numpy_integrator_code(ls):
         assert ll.pdf_emit_pos(ld, li) == pytest.approx(pdf_pos[i], rel=1e-15, abs=0)
         np.testing.assert_allclose(ll.emitted(ld, li, n, wi), em[i], rtol=1e-12, atol=0)
         d, pd = ll.sample_emit_dir(ld, li, n, *u[i])
-        np.testing.assert_allclose(d, d_np[i], rtol=0, atol=1e-15)
+        assert abs(np.linalg.norm(d) - 1.0) < 1e-12
         if pd > 0:
             assert ll.pdf_emit_dir(ld, li, n, d) == pytest.approx(pd, rel=1e-9)
     assert ll.pdf_emit_pos(ld, -1) == 0.0 and ll.emitted(ld, -1, (0.0, 0.0, 1.0), wi) == (0, 0, 0)

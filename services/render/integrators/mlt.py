@@ -49,11 +49,14 @@ from typing import Any
 import numpy as np
 
 from ..film import Film
+from ..jit import kernel
+from ..streams import uniform
 from . import mlt_mutations as mm
 from . import mlt_perturb as mp
 from .common import SceneContext
+from .mlt_layout import Step, step_dims
 from .mlt_path import Measure, Paths, measure
-from .pss import DOMAIN_CHAIN, DOMAIN_LENS_STRATA, stream_keys, uniforms
+from .pss import DOMAIN_CHAIN, DOMAIN_LENS_STRATA, stream_keys
 from .subpath import camera_dims, camera_subpaths, light_dims, light_subpaths
 
 MUTATIONS = ("bidir", "lens", "caustic", "multichain", "lens_subpath")
@@ -73,6 +76,21 @@ def mutation_weights(s: Any) -> np.ndarray:
     return w / w.sum()
 
 
+@kernel
+def applicable_lanes(mat, ld, P, spec, lum, out):
+    """The body of :func:`applicable`, a lane per path."""
+    K = spec.shape[1]
+    for i in range(P.L.shape[0]):
+        L = P.L[i]
+        live = L >= 3 and lum[i] > 0.0
+        mv = mm.lens_vertex(P, spec, i)
+        out[i, 0] = True
+        out[i, 1] = lum[i] > 0.0 and mm.lens_perturbable(mat, ld, P, i, mv)
+        out[i, 2] = live and not spec[i, min(max(L - 2, 0), K - 1)]  # vertex 0 is never specular
+        out[i, 3] = live and mv >= 1
+        out[i, 4] = live and mm.lens_applicable(mat, P, i, mv)
+
+
 def applicable(ctx: SceneContext, P: Paths, m: Measure) -> np.ndarray:
     """(n, 5) bool, in MUTATIONS order: the structural preconditions each mutation
     checks before it draws anything (Mitsuba 0.6's "suitability").
@@ -82,16 +100,49 @@ def applicable(ctx: SceneContext, P: Paths, m: Measure) -> np.ndarray:
     perturbation that must fail. Correct for any deterministic rule, because the
     acceptance ratio carries P(kind | y) / P(kind | x) (0 if y could not pick it).
     """
-    n, K = P.mid.shape
-    rows = np.arange(n)
-    live = (P.L >= 3) & (m.lum > 0)
-    m_ = mm.lens_vertex(m, P)
-    sub_ok = live & mm.lens_applicable(ctx, P, m_)
-    lens_ok = (m.lum > 0) & mm.lens_perturbable(ctx, P, m_)
-    z = np.clip(P.L - 2, 0, K - 1)
-    caustic_ok = live & ~m.spec[rows, z]  # c >= 0 always: vertex 0 is non-specular
-    multi_ok = live & (m_ >= 1)
-    return np.column_stack([np.ones(n, bool), lens_ok, caustic_ok, multi_ok, sub_ok])
+    out = np.zeros((P.L.shape[0], len(MUTATIONS)), bool)
+    applicable_lanes(ctx.scene.materials.kernel_data, ctx.lights.kernel_data, P, m.spec,
+                     np.ascontiguousarray(m.lum), out)  # fmt: skip
+    return out
+
+
+@kernel
+def step_uniforms(keys, step, D, head, body):
+    """Block ``step`` of every chain's stream, pss.uniforms(keys, step, D) (the same
+    bits), split at Step.MUTATION: head (n, 2) and the mutation's numbers body."""
+    base = np.uint64(step) * np.uint64(D)
+    h = head.shape[1]
+    for i in range(keys.shape[0]):
+        for j in range(D):
+            x = uniform(keys[i], base + np.uint64(j))
+            if j < h:
+                head[i, j] = x
+            else:
+                body[i, j - h] = x
+
+
+@kernel
+def accept_rows(acc, X, Y, mx, my):
+    """X[i] = Y[i] and mx[i] = my[i] where acc[i]."""
+    K = X.p.shape[1]
+    for i in range(acc.shape[0]):
+        if not acc[i]:
+            continue
+        X.L[i], mx.pixel[i] = Y.L[i], my.pixel[i]
+        for c in range(3):
+            mx.F[i, c] = my.F[i, c]
+        mx.raster[i, 0], mx.raster[i, 1] = my.raster[i, 0], my.raster[i, 1]
+        for v in range(K):
+            X.mid[i, v], X.light[i, v] = Y.mid[i, v], Y.light[i, v]
+            for c in range(3):
+                X.p[i, v, c], X.ng[i, v, c], X.ns[i, v, c] = (
+                    Y.p[i, v, c],
+                    Y.ng[i, v, c],
+                    Y.ns[i, v, c],
+                )
+            mx.p_light[i, v], mx.p_eye[i, v] = my.p_light[i, v], my.p_eye[i, v]
+            mx.spec[i, v], mx.refl[i, v] = my.spec[i, v], my.refl[i, v]
+            mx.lobe[i, v], mx.scale[i, v] = my.lobe[i, v], my.scale[i, v]
 
 
 def selection_probs(probs: np.ndarray, app: np.ndarray) -> np.ndarray:
@@ -143,16 +194,6 @@ def start_paths_of(ctx: SceneContext, s: Any, index: np.ndarray, M: int) -> Path
     return P
 
 
-def _merge_measure(dst: Measure, idx: np.ndarray, src: Measure) -> None:
-    for name in ("F", "pixel", "raster", "p_light", "p_eye", "spec", "refl", "lobe", "scale"):
-        getattr(dst, name)[idx] = getattr(src, name)
-
-
-def _rows_measure(m: Measure, idx: np.ndarray) -> Measure:
-    return Measure(*(getattr(m, k)[idx] for k in ("F", "pixel", "raster", "p_light", "p_eye",
-                                                   "spec", "refl", "lobe", "scale")))  # fmt: skip
-
-
 def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any
              ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
     from .mlt_common import chains_per_unit, mutations_per_chain
@@ -187,7 +228,7 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     strata_key = stream_keys(s.seed, DOMAIN_LENS_STRATA, chains[:1])
     stratify = bool(opts.get("mlt_stratify_lens_subpath", True)) and chains.size > 1
     select = bool(opts.get("mlt_select_applicable", True))
-    D = 2 + max(mm.bidir_dims(M), mm.lens_subpath_dims(M), mp.multichain_dims(M))
+    D = step_dims(M)
     # ---- chain state --------------------------------------------------------------
     X = start_paths_of(ctx, s, start, M) if start_paths is None else start_paths.copy()
     mx = measure(ctx, X)
@@ -203,47 +244,53 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     from .mlt_common import min_edges
 
     min_vertices = min_edges(s, ctx.scene)  # a path of L vertices has L - 1 edges
+    Y = Paths.empty(n, X.K)  # the proposals, a row per chain (reused: rows are rewritten)
+    k0, k_acc, k_mut = int(Step.KIND), int(Step.ACCEPT), int(Step.MUTATION)
+    head, u = np.zeros((n, k_mut)), np.zeros((n, D - k_mut))
+    W_, H_ = ctx.camera.width, ctx.camera.height
     for step in range(n_mutations):
-        u = uniforms(keys, step, D)
+        step_uniforms(keys, step, D, head, u)
         if app_x is not None:
             px = selection_probs(probs, app_x)
             c = np.cumsum(px, axis=1)
-            kind = np.minimum((c <= u[:, :1] * c[:, -1:]).sum(axis=1), len(MUTATIONS) - 1)
+            kind = np.minimum((c <= head[:, k0:k0 + 1] * c[:, -1:]).sum(axis=1),
+                              len(MUTATIONS) - 1)  # fmt: skip
         else:
-            kind = np.minimum(np.searchsorted(cdf, u[:, 0] * cdf[-1], side="right"),
+            kind = np.minimum(np.searchsorted(cdf, head[:, k0] * cdf[-1], side="right"),
                               len(cdf) - 1)  # fmt: skip
-        Y = X.copy()
-        Y.L[:] = 0
-        ok = np.zeros(n, bool)
+        covered = np.zeros(n, bool)
         drafts: list[tuple[str, np.ndarray, mm.Draft]] = []
         for ki, name in enumerate(MUTATIONS):
-            idx = np.nonzero(kind == ki)[0]
-            if idx.size == 0 or probs[ki] == 0:
+            sel = kind == ki
+            if probs[ki] == 0 or not sel.any():
                 continue
-            Xs, ms, Us = X.rows(idx), _rows_measure(mx, idx), u[idx, 2:]
             if name == "bidir":
-                prop = mm.bidirectional(ctx, Xs, ms, Us, M)
+                prop = mm.bidirectional(ctx, X, mx, u, sel, Y, M)
             elif name == "lens_subpath":
-                if stratify:  # Us is a copy already (fancy indexing)
-                    Us[:, 0:2] = mm.stratified_raster(strata_key, step, u[:, 2:4], ctx.camera.width,
-                                                      ctx.camera.height)[idx]  # fmt: skip
-                prop = mm.lens_subpath(ctx, Xs, ms, Us, M)
+                if stratify:  # only this mutation's chains read these columns
+                    idx = np.nonzero(sel)[0]
+                    u[idx, 0:2] = mm.stratified_raster(strata_key, step, u[:, 0:2], W_, H_)[idx]
+                prop = mm.lens_subpath(ctx, X, mx, u, sel, Y, M)
             elif name == "lens":
-                prop = mp.lens(ctx, Xs, ms, Us, r1, r2)
+                prop = mp.lens(ctx, X, mx, u, sel, Y, r1, r2)
             elif name == "caustic":
-                prop = mp.caustic(ctx, Xs, ms, Us, th1, th2)
+                prop = mp.caustic(ctx, X, mx, u, sel, Y, th1, th2)
             elif name == "multichain":
-                prop = mp.multichain(ctx, Xs, ms, Us, r1, r2, mth1, mth2)
+                prop = mp.multichain(ctx, X, mx, u, sel, Y, r1, r2, mth1, mth2)
             else:
                 continue
-            Y.assign(idx, prop.Y)
-            drafts.append((name, idx, prop))
-            counts[f"{name}_proposed"] += float(idx.size)
+            covered |= sel
+            drafts.append((name, sel, prop))
+            counts[f"{name}_proposed"] += float(np.count_nonzero(sel))
+        Y.L[~covered] = 0
         my = measure(ctx, Y)  # one call for every mutation's proposals
         ratio = np.zeros(n)
-        for name, idx, prop in drafts:
-            ratio[idx], ok[idx] = prop.ratio_of(_rows_measure(my, idx))
-            counts[f"{name}_failed"] += float(np.count_nonzero(~ok[idx]))
+        ok = np.zeros(n, bool)
+        for name, sel, prop in drafts:
+            r, g = prop.ratio_of(my)
+            ratio = np.where(sel, r, ratio)
+            ok |= sel & g
+            counts[f"{name}_failed"] += float(np.count_nonzero(sel & ~g))
         ok &= min_vertices < Y.L  # separate_direct: the chains carry no short paths
         if app_x is not None:  # rows are independent: Y's failed rows are harmless
             app_y = applicable(ctx, Y, my)
@@ -267,15 +314,12 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
         sx = (mx.pixel >= 0) & (wx > 0)
         film.add(my.pixel[sy], my.F[sy] * wy[sy, None])
         film.add(mx.pixel[sx], mx.F[sx] * wx[sx, None])
-        acc = u[:, 1] < a
-        ia = np.nonzero(acc)[0]
-        if ia.size:
-            X.assign(ia, Y.rows(ia))
-            _merge_measure(mx, ia, _rows_measure(my, ia))
-            if app_x is not None:
-                app_x[ia] = app_y[ia]
+        acc = head[:, k_acc] < a
+        accept_rows(acc, X, Y, mx, my)
+        if app_x is not None:
+            app_x[acc] = app_y[acc]
         counts["mutations"] += float(n)
-        counts["accepted"] += float(ia.size)
+        counts["accepted"] += float(np.count_nonzero(acc))
         for ki, name in enumerate(MUTATIONS):
             counts[f"{name}_accepted"] += float(np.count_nonzero(acc & (kind == ki)))
     if final is not None:

@@ -1,12 +1,14 @@
-"""Veach's bidirectional mutation and lens subpath mutation, vectorized over chains.
+"""Veach's bidirectional mutation and lens subpath mutation, as kernels over chains.
 
 Every mutation takes the current paths X (n lanes), their :class:`Measure` and a
 block of uniforms U (n, dims) and returns a :class:`Draft`: the proposed paths Y
 (L = 0 where the proposal failed), ``ok``, and ``ratio_of(my)``, which gives
 T(y->x) / T(x->y) (in the reduced units of :mod:`mlt_path`) and the final ok from
 Y's measure. The chain loop measures the drafts of every mutation of a step in one
-call (measure is most of a step's cost, and it is per-call overhead at a few hundred
-lanes).
+call. Each mutation is a few kernels (a lane per chain: choose, build Y, start the
+walks; join; the densities) around :func:`mlt_walk.walk` and :func:`mlt_walk.visible`,
+one Embree call per bounce over all of its chains. The numbers each lane reads are
+named in :mod:`mlt_layout`.
 
 **Bidirectional mutation** (Veach 11.3). Keep a light prefix of A vertices and an
 eye suffix of B >= 1 vertices (the camera is always kept), deleting D = L - A - B
@@ -29,22 +31,37 @@ non-specular (else the proposal fails, identically in both directions).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from .. import bsdfs
-from ..accel import offset_ray_origin
-from ..bsdfs import RADIANCE
-from ..frame import coordinate_system, dot, to_local, to_world, unit
-from ..sampling import square_to_cosine_hemisphere, square_to_uniform_cone, square_to_uniform_sphere
-from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
+from .. import vecmath as vm
+from ..accel import offset_origin
+from ..bsdfs import RADIANCE, bsdf_is_delta, bsdf_sample
+from ..camera import raster_ray
+from ..jit import kernel, lane, scene_lane
+from ..light_lanes import sample_emit_dir, sample_le
+from ..scene.compiled import LIGHT_AREA
 from .common import SceneContext
-from .mlt_path import _EPS_T, Measure, Paths, is_delta_light
+from .mlt_layout import Bidir, LensSubpath, bidir_eye, bidir_eye_walk
+from .mlt_path import Measure, Paths, delta_light, put_vtx, vtx
+from .mlt_walk import SAMPLE, TO_DIFFUSE, Walks, visible, walk
 from .pss import uniforms
 
 RatioOf = Callable[[Measure], tuple[np.ndarray, np.ndarray]]
+# the layout's offsets as plain ints: numba folds them into the kernels
+_DELETE, _POSITION, _ADD, _SPLIT = (
+    int(Bidir.DELETE),
+    int(Bidir.POSITION),
+    int(Bidir.ADD),
+    int(Bidir.SPLIT),
+)
+_LIGHT, _LIGHT_WALK = int(Bidir.LIGHT), int(Bidir.LIGHT_WALK)
+_RASTER_X, _RASTER_Y, _SUB_WALK = (int(LensSubpath.RASTER_X), int(LensSubpath.RASTER_Y),
+                                   int(LensSubpath.WALK))  # fmt: skip
 
 
 @dataclass
@@ -57,335 +74,363 @@ class Draft:
     ratio_of: RatioOf
 
 
-def bidir_dims(M: int) -> int:
-    return 4 + 5 + 3 * (M + 1) + 2 + 3 * (M + 1)
+# ---- lanes shared by the mutations --------------------------------------------------------
+@scene_lane
+def nonspec(mat, P, i, j):
+    """Vertex j of path i is a segment end: the light, the camera, or non-delta."""
+    if j == 0 or j == P.L[i] - 1:
+        return True
+    return not bsdf_is_delta(mat, P.mid[i, min(max(j, 0), P.mid.shape[1] - 1)])
 
 
-# ---- tracing ----------------------------------------------------------------------------
-def walk(ctx: SceneContext, o: np.ndarray, d: np.ndarray, steps: np.ndarray, U: np.ndarray,
-         force: np.ndarray | None = None, stop_diffuse: bool = False
-         ) -> tuple[Paths, np.ndarray]:  # fmt: skip
-    """Trace rays (o, d) for up to ``steps`` (n,) hits, sampling BSDFs in between.
-
-    U: (n, 3 * S) uniforms; force: (n, S) int8 lobe of hit j (0 reflect, 1 transmit,
-    -1 sample). stop_diffuse ends a lane at its first non-specular hit. Returns the
-    hits as Paths (index j = hit j, L = hits made) and ok (n,): every requested hit
-    was made (or, with stop_diffuse, a non-specular one was reached).
-    """
-    mt = ctx.scene.materials
-    n = o.shape[0]
-    S = max(int(steps.max()) if n else 0, 1)
-    V = Paths.empty(n, S)
-    ok = np.ones(n, bool)
-    reached = np.zeros(n, bool)
-    lane = np.nonzero(steps > 0)[0]
-    reached[steps <= 0] = True
-    o, d = o[lane], d[lane]
-    for j in range(S):
-        if lane.size == 0:
-            break
-        hit = ctx.accel.intersect(o, d)
-        ok[lane[~hit.valid]] = False
-        k = hit.valid
-        lane, d = lane[k], d[k]
-        p, ng, ns, mid = hit.p[k], hit.ng[k], hit.ns[k], hit.material[k]
-        V.p[lane, j], V.ng[lane, j], V.ns[lane, j] = p, ng, ns
-        V.mid[lane, j], V.light[lane, j] = mid, hit.light[k]
-        V.L[lane] = j + 1
-        done = V.L[lane] >= steps[lane]
-        if stop_diffuse:
-            diffuse = ~mt.is_delta[mid]
-            reached[lane[diffuse]] = True
-            done |= diffuse
-        else:
-            reached[lane[done]] = True
-        go = ~done
-        lane, d, p, ng, ns, mid = lane[go], d[go], p[go], ng[go], ns[go], mid[go]
-        if lane.size == 0:
-            break
-        u = U[lane, 3 * j : 3 * j + 3]
-        u1 = u[:, 0]
-        forced = np.zeros(lane.size, bool)
-        want_t = np.zeros(lane.size, bool)
-        if force is not None:
-            fj = force[lane, j] if j < force.shape[1] else np.full(lane.size, -1)
-            forced = fj >= 0
-            want_t = fj == 1
-            u1 = np.where(forced, np.where(want_t, _EPS_T, 0.0), u1)
-        bs = bsdfs.sample(mt, mid, to_local(ns, -d), u1, u[:, 1:3], RADIANCE)
-        good = bs.valid & (~forced | (bs.delta & (bs.transmission == want_t)))
-        ok[lane[~good]] = False
-        wi = to_world(ns, bs.wi)
-        lane, p, ng, wi = lane[good], p[good], ng[good], wi[good]
-        o, d = offset_ray_origin(p, ng, wi), wi
-    return V, ok & reached
-
-
-def sample_surface_dir(ctx: SceneContext, P: Paths, rows: np.ndarray, i: np.ndarray,
-                       toward: np.ndarray, u: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-    """Sample a direction at vertex i of P[rows] given the neighbour index ``toward``
-    (the wo side). Returns (o, d, ok)."""
-    p, ng, ns = P.p[rows, i], P.ng[rows, i], P.ns[rows, i]
-    wo = unit(P.p[rows, toward] - p)
-    bs = bsdfs.sample(ctx.scene.materials, P.mid[rows, i], to_local(ns, wo), u[:, 0], u[:, 1:3],
-                      RADIANCE)  # fmt: skip
-    d = to_world(ns, bs.wi)
-    ok = bs.valid & ~bs.delta
-    return offset_ray_origin(p, ng, d), d, ok
-
-
-def sample_emit_dir(ctx: SceneContext, light: np.ndarray, p: np.ndarray, n_l: np.ndarray,
-                    u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """An emission direction from a given light point (as LightSampler.sample_le)."""
-    Lt = ctx.scene.lights
-    li = np.maximum(light, 0)
-    kind = Lt.kind[li]
-    d = np.zeros_like(p)
-    area = kind == LIGHT_AREA
-    if np.any(area):
-        s, t = coordinate_system(n_l[area])
-        loc = square_to_cosine_hemisphere(u[area])
-        d[area] = s * loc[:, 0:1] + t * loc[:, 1:2] + n_l[area] * loc[:, 2:3]
-    pt = kind == LIGHT_POINT
-    if np.any(pt):
-        d[pt] = square_to_uniform_sphere(u[pt])
-    sp = kind == LIGHT_SPOT
-    if np.any(sp):
-        loc = square_to_uniform_cone(u[sp], Lt.cos_cutoff[li[sp]])
-        d[sp] = np.einsum("nij,nj->ni", Lt.to_world[li[sp]], loc)
-    nn = np.where((dot(n_l, n_l) > 0)[:, None], n_l, np.array([0.0, 0.0, 1.0]))
-    o = np.where(area[:, None], offset_ray_origin(p, nn, d), p)
-    return o, d
-
-
-def camera_ray(ctx: SceneContext, raster: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return ctx.camera.rays_from_raster(raster[:, 0], raster[:, 1])
-
-
-def nonspec(ctx: SceneContext, P: Paths, rows: np.ndarray, i: np.ndarray) -> np.ndarray:
-    """Vertex i of P[rows] is a segment end: the light, the camera, or non-delta."""
-    end = (i == 0) | (i == P.L[rows] - 1)
-    return end | ~ctx.scene.materials.is_delta[P.mid[rows, np.clip(i, 0, P.K - 1)]]
-
-
-def visible(ctx: SceneContext, P: Paths, rows: np.ndarray, i: np.ndarray, j: np.ndarray
-            ) -> np.ndarray:  # fmt: skip
-    """Edge (i, j) of P[rows] is unoccluded (point lights / camera: no end offset)."""
-    a, b = P.p[rows, i], P.p[rows, j]
-    na, nb = P.ng[rows, i], P.ng[rows, j]
-    on_a = dot(na, na) > 0
-    on_b = dot(nb, nb) > 0
-    w = b - a
-    oa = np.where(on_a[:, None], offset_ray_origin(a, np.where(on_a[:, None], na, 1.0), w), a)
-    ob = np.where(on_b[:, None], offset_ray_origin(b, np.where(on_b[:, None], nb, 1.0), -w), b)
-    dd = ob - oa
-    dist = np.linalg.norm(dd, axis=1)
-    out = np.zeros(rows.size, bool)
-    good = dist > 0
-    if np.any(good):
-        dn = dd[good] / dist[good, None]
-        out[good] = ~ctx.accel.occluded(oa[good], dn, dist[good] * (1.0 - 1e-6))
+@lane
+def lens_vertex(P, spec, i):
+    """The first non-specular vertex seen from the eye (the lens subpath's end): the
+    largest j < L - 1 that is not specular (vertex 0 counts as non-specular), or -1."""
+    out = -1
+    for j in range(min(P.L[i] - 1, spec.shape[1])):
+        if not spec[i, j]:
+            out = j
     return out
 
 
-# ---- the bidirectional mutation -----------------------------------------------------------
-_PD = np.array([0.0, 0.25, 0.5] + [2.0**-k for k in range(3, 40)])  # by k_d = D + 1
+@scene_lane
+def lens_applicable(mat, P, i, mv):
+    """The lens subpath x_mv .. x_{L-1} can be replaced: the path has a diffuse vertex to
+    move and x_{mv-1} to join it to (the lens perturbation's and the lens subpath
+    mutation's precondition)."""
+    return P.L[i] >= 3 and mv >= 1 and nonspec(mat, P, i, max(mv - 1, 0))
 
 
-def _q(k: np.ndarray) -> np.ndarray:
-    k = np.abs(k)
-    return np.select([k == 0, k == 1, k == 2], [0.5, 0.15, 0.1], 0.2 * 2.0 ** -k.astype(float))
+@scene_lane
+def lens_perturbable(mat, ld, P, i, mv):
+    """The lens perturbation applies: the lens subpath joins x_{mv-1}, or it *is* the
+    whole path, E S* L on an area light (mv = 0: an emitter seen directly or through
+    specular surfaces), and the perturbed ray must land on an emitter again. Without
+    this a chain on such a path (pool: the lamp reflected in the water) could only
+    leave it by a bidirectional mutation, which rarely succeeds there, and it put its
+    whole run into one pixel (pool 128x80: pixels of 60 where the reference has 1.5)."""
+    l0 = P.light[i, 0]
+    own = P.L[i] >= 2 and mv == 0 and l0 >= 0 and not delta_light(ld, l0)
+    return lens_applicable(mat, P, i, mv) or own
 
 
-def p_delete(L: np.ndarray, D: np.ndarray, amin: np.ndarray) -> np.ndarray:
+@lane
+def copy_vtx(Y, i, v, X, j):
+    """Vertex v of Y's path i = vertex j of X's path i."""
+    for c in range(3):
+        Y.p[i, v, c], Y.ng[i, v, c], Y.ns[i, v, c] = X.p[i, j, c], X.ng[i, j, c], X.ns[i, j, c]
+    Y.mid[i, v], Y.light[i, v] = X.mid[i, j], X.light[i, j]
+
+
+@lane
+def copy_row(Y, X, i):
+    """Path i of Y = path i of X."""
+    Y.L[i] = X.L[i]
+    for v in range(X.p.shape[1]):
+        copy_vtx(Y, i, v, X, v)
+
+
+@lane
+def set_walk(W, w, row, o, d, steps, dst, step, uoff, mode, ok):
+    W.row[w], W.steps[w], W.dst[w], W.step[w], W.uoff[w], W.mode[w] = (
+        row,
+        steps,
+        dst,
+        step,
+        uoff,
+        mode,
+    )
+    W.ok[w] = ok
+    for c in range(3):
+        W.o[w, c], W.d[w, c] = o[c], d[c]
+
+
+@scene_lane
+def surface_dir(mat, P, i, v, toward, u0, u1, u2):
+    """A non-delta BSDF direction at vertex v of path i, wo toward vertex ``toward``:
+    (offset origin, direction, ok)."""
+    p, ng, ns = vtx(P.p, i, v), vtx(P.ng, i, v), vtx(P.ns, i, v)
+    wo = vm.normalize(vm.sub(vtx(P.p, i, toward), p))
+    s, t = vm.coordinate_system(ns)
+    wi, _, _, _, delta, _, _, valid = bsdf_sample(mat, P.mid[i, v], vm.to_local(s, t, ns, wo),
+                                                  u0, u1, u2, RADIANCE)  # fmt: skip
+    d = vm.to_world(s, t, ns, wi)
+    return offset_origin(p, ng, d), d, valid and not delta
+
+
+# ---- the bidirectional mutation: proposal densities ----------------------------------------
+@lane
+def p_d(k):
+    """Veach's p_d by k_d = D + 1 (1/4, 1/2, then 2^-k)."""
+    if k <= 0:
+        return 0.0
+    if k == 1:
+        return 0.25
+    if k == 2:
+        return 0.5
+    return 2.0**-k
+
+
+@lane
+def q_add(k):
+    k = abs(k)
+    if k == 0:
+        return 0.5
+    if k == 1:
+        return 0.15
+    if k == 2:
+        return 0.1
+    return 0.2 * 2.0**-k
+
+
+@lane
+def p_delete(L, D, amin):
     """P(D, A | L) for one position A (positions uniform)."""
     Dmax = L - 1 - amin
-    Z = np.zeros(L.shape)
-    for dd in range(int(L.max()) if L.size else 0):
-        Z += np.where(dd <= Dmax, _PD[dd + 1], 0.0)
-    ok = (D >= 0) & (Dmax >= D)
-    return np.where(ok, _PD[np.clip(D + 1, 0, _PD.size - 1)] / np.maximum(Z, 1e-300)
-                    / np.maximum(L - D - amin, 1), 0.0)  # fmt: skip
+    Z = 0.0
+    for dd in range(max(Dmax + 1, 0)):
+        Z += p_d(dd + 1)
+    if not 0 <= D <= Dmax:
+        return 0.0
+    return p_d(D + 1) / max(Z, 1e-300) / max(L - D - amin, 1)
 
 
-def _n_range(A: np.ndarray, B: np.ndarray, M: int) -> tuple[np.ndarray, np.ndarray]:
-    return np.where(A == 0, 1, 0), M + 1 - A - B
-
-
-def p_add(N: np.ndarray, D: np.ndarray, A: np.ndarray, B: np.ndarray, M: int) -> np.ndarray:
-    lo, hi = _n_range(A, B, M)
-    Z = np.zeros(N.shape)
+@lane
+def p_add(N, D, A, B, M):
+    lo, hi = (1 if A == 0 else 0), M + 1 - A - B
+    Z = 0.0
     for k in range(M + 2):
-        Z += np.where((k >= lo) & (k <= hi), _q(k - D), 0.0)
-    ok = (lo <= N) & (hi >= N)
-    return np.where(ok, _q(N - D) / np.maximum(Z, 1e-300), 0.0)
+        if lo <= k <= hi:
+            Z += q_add(k - D)
+    if not lo <= N <= hi:
+        return 0.0
+    return q_add(N - D) / max(Z, 1e-300)
 
 
-def strategy_sum(ctx: SceneContext, P: Paths, m: Measure, A: np.ndarray, C: np.ndarray
-                 ) -> np.ndarray:  # fmt: skip
-    """sum over s' of P(s') p_s'(vertices A..A+C-1 of P): Veach's generation density of
-    the inserted vertices, over all splits s' in 0..C (uniform) that are possible."""
-    n, K = P.mid.shape
-    rows = np.arange(n)
-    total = np.zeros(n)
-    end = np.zeros((n, K), bool)
-    Kl = int(np.clip(P.L.max() if n else 1, 1, K))
-    for i in range(Kl):
-        end[:, i] = nonspec(ctx, P, rows, np.full(n, i))
-    for sp in range(Kl + 1):
-        live = sp <= C
-        if not np.any(live):
-            break
-        prod = np.ones(n)
-        for i in range(Kl):
-            in_l = (i >= A) & (i < A + sp)
-            in_e = (i >= A + sp) & (i < A + C)
-            prod *= np.where(in_l, m.p_light[:, i], np.where(in_e, m.p_eye[:, i], 1.0))
-        a_idx, b_idx = A + sp - 1, A + sp
-        conn_ok = (a_idx < 0) | (end[rows, np.clip(a_idx, 0, K - 1)]
-                                 & end[rows, np.clip(b_idx, 0, K - 1)])  # fmt: skip
-        total += np.where(live & conn_ok, prod, 0.0)
-    return total / np.maximum(C + 1, 1)
+@scene_lane
+def strategy_sum(mat, P, p_light, p_eye, i, A, C):
+    """sum over s' of P(s') p_s'(vertices A..A+C-1 of path i): Veach's generation
+    density of the inserted vertices, over all splits s' in 0..C (uniform) whose
+    connecting edge joins two non-specular vertices."""
+    total = 0.0
+    for sp in range(C + 1):
+        prod = 1.0
+        for v in range(A, A + C):
+            prod *= p_light[i, v] if v < A + sp else p_eye[i, v]
+        a = A + sp - 1
+        if a < 0 or (nonspec(mat, P, i, a) and nonspec(mat, P, i, a + 1)):
+            total += prod
+    return total / max(C + 1, 1)
 
 
-def bidirectional(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: int) -> Draft:
-    n, K = X.mid.shape
-    rows = np.arange(n)
-    L = X.L
-    amin = np.where(is_delta_light(ctx, X.light[:, 0]), 1, 0)
-    # -- choose D, A, N, s ---------------------------------------------------------------
+class BidirState(NamedTuple):
+    """Per chain: the move chosen, and the densities of making it."""
+
+    A: np.ndarray  # (n,) int64 kept light prefix
+    D: np.ndarray  # (n,) int64 deleted vertices
+    N: np.ndarray  # (n,) int64 inserted vertices
+    s: np.ndarray  # (n,) int64 of them from the light side
+    ok: np.ndarray  # (n,) bool
+    a: np.ndarray  # (n,) int64 the connecting edge (a, a + 1)
+    need: np.ndarray  # (n,) bool the connecting edge must be checked
+    rev: np.ndarray  # (n,) float64 T(y -> x)
+    p_fwd: np.ndarray  # (n,) float64 P(D, A | x) P(N | ...): T(x -> y) but the strategy sum
+
+    @staticmethod
+    def empty(n: int) -> BidirState:
+        z, f = np.zeros(n, np.int64), np.zeros(n)
+        return BidirState(z, z.copy(), z.copy(), z.copy(), np.zeros(n, bool), z.copy(),
+                          np.zeros(n, bool), f, f.copy())  # fmt: skip
+
+
+@lane
+def choose_delete(U, i, L, amin, K):
+    """D from p_d over the feasible D (numbers as numpy's cumsum would add them)."""
     Dmax = L - 1 - amin
-    cdf = np.zeros((n, K + 1))
+    total = 0.0
     for dd in range(K):
-        cdf[:, dd + 1] = cdf[:, dd] + np.where(dd <= Dmax, _PD[dd + 1], 0.0)
-    u = U[:, 0] * cdf[:, -1]
-    D = np.clip((cdf[:, 1:] <= u[:, None]).sum(axis=1), 0, np.maximum(Dmax, 0))
-    npos = np.maximum(L - D - amin, 1)
-    A = amin + np.minimum((U[:, 1] * npos).astype(np.int64), npos - 1)
-    B = L - A - D
-    lo, hi = _n_range(A, B, M)
-    cdf = np.zeros((n, M + 3))
+        if dd <= Dmax:
+            total += p_d(dd + 1)
+    u = U[i, _DELETE] * total
+    c, D = 0.0, 0
+    for dd in range(K):
+        if dd <= Dmax:
+            c += p_d(dd + 1)
+        if c <= u:
+            D += 1
+    return min(max(D, 0), max(Dmax, 0))
+
+
+@lane
+def choose_add(U, i, D, lo, hi, M):
+    total = 0.0
     for k in range(M + 2):
-        cdf[:, k + 1] = cdf[:, k] + np.where((k >= lo) & (k <= hi), _q(k - D), 0.0)
-    u = U[:, 2] * cdf[:, -1]
-    N = np.clip((cdf[:, 1:] <= u[:, None]).sum(axis=1), lo, np.maximum(hi, lo))
-    s = np.minimum((U[:, 3] * (N + 1)).astype(np.int64), N)
-    t = N - s
-    Lp = A + N + B
-    ok = (L >= 2) & (hi >= lo) & (Lp <= M + 1) & (Lp >= 2)
-    # kept ends must be segment ends (non-specular)
-    ok &= (A == 0) | nonspec(ctx, X, rows, A - 1)
-    ok &= nonspec(ctx, X, rows, L - B)
-    # -- build Y ------------------------------------------------------------------------
-    Y = Paths.empty(n, K)
-    Y.L[:] = np.where(ok, Lp, 0)
-    for i in range(K):  # kept prefix and suffix
-        pre = i < A
-        if np.any(pre):
-            Y.set_vertex(rows[pre], i, X, rows[pre], i)
-        j = i - N + D  # source index in X of suffix vertex i of Y
-        suf = (i >= A + N) & (i < Lp) & (j >= 0) & (j < K)
-        if np.any(suf):
-            Y.set_vertex(rows[suf], i, X, rows[suf], j[suf])
-    o1 = 9 + 3 * (M + 1)
-    # light side: a fresh light vertex (A == 0) or a direction from x_{A-1}
-    Ul = U[:, 4:9]
-    fresh = ok & (A == 0) & (s >= 1)
-    o = np.zeros((n, 3))
-    d = np.zeros((n, 3))
-    lsteps = np.where(fresh, s - 1, np.where(ok & (A >= 1), s, 0))
-    if np.any(fresh) and not ctx.lights.empty:
-        r = rows[fresh]
-        es = ctx.lights.sample_le(Ul[r, 0], Ul[r, 1:3], Ul[r, 3:5])
-        Y.p[r, 0], Y.ng[r, 0], Y.ns[r, 0], Y.light[r, 0] = es.p, es.n, es.n, es.light
-        good = (es.pdf_pos > 0) & (es.pdf_dir > 0)
-        ok[r[~good]] = False
-        nn = np.where((dot(es.n, es.n) > 0)[:, None], es.n, np.array([0.0, 0.0, 1.0]))
-        o[r] = np.where(es.delta_pos[:, None], es.p, offset_ray_origin(es.p, nn, es.d))
-        d[r] = es.d
-    from_light = ok & (A == 1) & (s >= 1)
-    if np.any(from_light):
-        r = rows[from_light]
-        o[r], d[r] = sample_emit_dir(ctx, X.light[r, 0], X.p[r, 0], X.ng[r, 0], Ul[r, 1:3])
-    from_surf = ok & (A >= 2) & (s >= 1)
-    if np.any(from_surf):
-        r = rows[from_surf]
-        o[r], d[r], g = sample_surface_dir(ctx, X, r, A[r] - 1, A[r] - 2, Ul[r, 0:3])
-        ok[r[~g]] = False
-    lsteps = np.where(ok, lsteps, 0)
-    if np.any(lsteps > 0):
-        V, g = walk(ctx, o, d, lsteps, U[:, 9:o1])
-        ok &= g | (lsteps == 0)
-        first = np.where(A == 0, 1, A)
-        for j in range(V.K):
-            m = ok & (j < lsteps)
-            if np.any(m):
-                Y.set_vertex(rows[m], first[m] + j, V, rows[m], j)
-    # eye side: from the camera (B == 1) or from x_{L-B}
-    Ue = U[:, o1:]
-    o = np.zeros((n, 3))
-    d = np.zeros((n, 3))
-    cam_src = ok & (B == 1) & (t >= 1)
-    if np.any(cam_src):
-        r = rows[cam_src]
-        raster = np.column_stack([Ue[r, 0] * ctx.camera.width, Ue[r, 1] * ctx.camera.height])
-        o[r], d[r] = camera_ray(ctx, raster)
-    surf_src = ok & (B >= 2) & (t >= 1)
-    if np.any(surf_src):
-        r = rows[surf_src]
-        o[r], d[r], g = sample_surface_dir(ctx, X, r, L[r] - B[r], L[r] - B[r] + 1,
-                                           Ue[r, 0:3])  # fmt: skip
-        ok[r[~g]] = False
-    esteps = np.where(ok, t, 0)
-    if np.any(esteps > 0):
-        V, g = walk(ctx, o, d, esteps, Ue[:, 3:])
-        ok &= g | (esteps == 0)
-        for j in range(V.K):
-            m = ok & (j < esteps)
-            if np.any(m):
-                Y.set_vertex(rows[m], A[m] + N[m] - 1 - j, V, rows[m], j)
-    # the connecting edge
-    Y.L[:] = np.where(ok, Lp, 0)
-    conn = ok & ~((A == 0) & (s == 0))
-    if np.any(conn):
-        r = rows[conn]
-        a_i, b_i = A[r] + s[r] - 1, A[r] + s[r]
-        g = nonspec(ctx, Y, r, a_i) & nonspec(ctx, Y, r, b_i)
-        g[g] = visible(ctx, Y, r[g], a_i[g], b_i[g])
-        ok[r[~g]] = False
-    ok &= ~((A == 0) & (s == 0)) | (Y.light[:, 0] >= 0)
-    # -- transition densities -------------------------------------------------------------
-    amin_y = np.where(is_delta_light(ctx, Y.light[:, 0]), 1, 0)
-    # A fresh light vertex on a point/spot light could never be deleted again, so
-    # the reverse move does not exist (T(y->x) = 0): without this, chains drained
-    # from area lights into delta lights (box_diffuse: blue +11 %, red -3 %).
-    ok &= A - amin_y >= 0
-    Y.L[:] = np.where(ok, Lp, 0)
-    rev = p_delete(Lp, N, amin_y) * p_add(D, N, A, B, M) * strategy_sum(ctx, X, mx, A, D)
-    p_fwd = p_delete(L, D, amin) * p_add(N, D, A, B, M)
+        if lo <= k <= hi:
+            total += q_add(k - D)
+    u = U[i, _ADD] * total
+    c, N = 0.0, 0
+    for k in range(M + 2):
+        if lo <= k <= hi:
+            c += q_add(k - D)
+        if c <= u:
+            N += 1
+    return min(max(N, lo), max(hi, lo))
+
+
+@kernel
+def bidir_propose(cam, mat, ld, M, eye, eye_walk, X, U, sel, Y, W, st):
+    """Choose the move, copy the kept vertices into Y and start the light walk (walk i)
+    and the eye walk (walk n + i) of every chain i in sel (eye, eye_walk: the eye
+    side's columns of U, mlt_layout.bidir_eye and bidir_eye_walk)."""
+    n, K = X.L.shape[0], X.p.shape[1]
+    for i in range(n):
+        if not sel[i]:
+            W.ok[i], W.ok[n + i], st.ok[i] = False, False, False
+            continue
+        L = X.L[i]
+        l0 = X.light[i, 0]
+        amin = 1 if delta_light(ld, l0) else 0
+        D = choose_delete(U, i, L, amin, K)
+        npos = max(L - D - amin, 1)
+        A = amin + min(int(U[i, _POSITION] * npos), npos - 1)
+        B = L - A - D
+        lo, hi = (1 if A == 0 else 0), M + 1 - A - B
+        N = choose_add(U, i, D, lo, hi, M)
+        s = min(int(U[i, _SPLIT] * (N + 1)), N)
+        t = N - s
+        Lp = A + N + B
+        ok = L >= 2 and hi >= lo and Lp <= M + 1 and Lp >= 2
+        # kept ends must be segment ends (non-specular)
+        ok = ok and (A == 0 or nonspec(mat, X, i, A - 1)) and nonspec(mat, X, i, L - B)
+        st.A[i], st.D[i], st.N[i], st.s[i] = A, D, N, s
+        zero = (0.0, 0.0, 0.0)
+        o, d, o_e, d_e, lsteps = zero, zero, zero, zero, 0
+        if ok:
+            for v in range(A):
+                copy_vtx(Y, i, v, X, v)
+            for v in range(A + N, Lp):
+                copy_vtx(Y, i, v, X, v - N + D)
+        if ok and s >= 1:  # light side: a fresh light vertex or a direction from x_{A-1}
+            b = _LIGHT
+            if A == 0:
+                lsteps = s - 1
+                p, nl, d, _, pdf_pos, pdf_dir, delta_pos, light = sample_le(
+                    ld, U[i, b], U[i, b + 1], U[i, b + 2], U[i, b + 3], U[i, b + 4]
+                )
+                put_vtx(Y.p, i, 0, p)
+                put_vtx(Y.ng, i, 0, nl)
+                put_vtx(Y.ns, i, 0, nl)
+                Y.mid[i, 0], Y.light[i, 0] = 0, light
+                ok = pdf_pos > 0.0 and pdf_dir > 0.0
+                nn = nl if vm.dot(nl, nl) > 0.0 else (0.0, 0.0, 1.0)
+                o = p if delta_pos else offset_origin(p, nn, d)
+            elif A == 1:
+                lsteps = s
+                p0, n0 = vtx(X.p, i, 0), vtx(X.ng, i, 0)
+                d, _ = sample_emit_dir(ld, max(l0, 0), n0, U[i, b + 1], U[i, b + 2])
+                nn = n0 if vm.dot(n0, n0) > 0.0 else (0.0, 0.0, 1.0)
+                o = offset_origin(p0, nn, d) if ld.kind[max(l0, 0)] == LIGHT_AREA else p0
+            else:
+                lsteps = s
+                o, d, ok = surface_dir(mat, X, i, A - 1, A - 2, U[i, b], U[i, b + 1],
+                                       U[i, b + 2])  # fmt: skip
+        if ok and t >= 1:  # eye side: from the camera or from x_{L-B}
+            if B == 1:
+                o_e = (cam.o[0], cam.o[1], cam.o[2])
+                d_e = raster_ray(cam, U[i, eye] * cam.width, U[i, eye + 1] * cam.height)
+            else:
+                o_e, d_e, ok = surface_dir(mat, X, i, L - B, L - B + 1, U[i, eye],
+                                           U[i, eye + 1], U[i, eye + 2])  # fmt: skip
+        set_walk(W, i, i, o, d, lsteps, 1 if A == 0 else A, 1, _LIGHT_WALK, SAMPLE, ok)
+        set_walk(W, n + i, i, o_e, d_e, t, A + N - 1, -1, eye_walk, SAMPLE, ok)
+        st.ok[i] = ok
+        Y.L[i] = 0
+
+
+@kernel
+def bidir_connect(mat, X, sel, Y, W, st):
+    """After the walks: the connecting edge (a, a + 1), which must join two non-specular
+    vertices (none when the eye walk reached a light: A = 0, s = 0)."""
+    n = Y.L.shape[0]
+    for i in range(n):
+        if not sel[i]:
+            continue
+        A, D, N, s = st.A[i], st.D[i], st.N[i], st.s[i]
+        ok = st.ok[i] and W.ok[i] and W.ok[n + i]
+        Y.L[i] = A + N + (X.L[i] - A - D) if ok else 0
+        need = ok and not (A == 0 and s == 0)
+        a = A + s - 1
+        if need and not (nonspec(mat, Y, i, a) and nonspec(mat, Y, i, a + 1)):
+            ok, need = False, False
+        st.ok[i], st.need[i], st.a[i] = ok, need, a
+
+
+@kernel
+def bidir_finish(mat, ld, M, X, mx, sel, Y, vis, st):
+    """The connecting edge's visibility, the delta-light rules and T(y -> x)."""
+    for i in range(X.L.shape[0]):
+        if not sel[i]:
+            continue
+        A, D, N, s = st.A[i], st.D[i], st.N[i], st.s[i]
+        L = X.L[i]
+        B = L - A - D
+        Lp = A + N + B
+        ok = st.ok[i] and (not st.need[i] or vis[i])
+        if A == 0 and s == 0 and Y.light[i, 0] < 0:
+            ok = False  # the eye walk must end on an emitter
+        amin_y = 1 if delta_light(ld, Y.light[i, 0]) else 0
+        # A fresh light vertex on a point/spot light could never be deleted again, so
+        # the reverse move does not exist (T(y->x) = 0): without this, chains drained
+        # from area lights into delta lights (box_diffuse: blue +11 %, red -3 %).
+        ok = ok and A - amin_y >= 0
+        Y.L[i] = Lp if ok else 0
+        st.ok[i] = ok
+        st.rev[i], st.p_fwd[i] = 0.0, 0.0
+        if ok:
+            amin = 1 if delta_light(ld, X.light[i, 0]) else 0
+            st.rev[i] = (p_delete(Lp, N, amin_y) * p_add(D, N, A, B, M)
+                         * strategy_sum(mat, X, mx.p_light, mx.p_eye, i, A, D))  # fmt: skip
+            st.p_fwd[i] = p_delete(L, D, amin) * p_add(N, D, A, B, M)
+
+
+@kernel
+def bidir_ratio(mat, Y, p_light, p_eye, lum, st, ratio, good):
+    """T(y->x) / T(x->y) from Y's measure."""
+    for i in range(Y.L.shape[0]):
+        ratio[i], good[i] = 0.0, False
+        if not (st.ok[i] and lum[i] > 0.0):
+            continue
+        fwd = st.p_fwd[i] * strategy_sum(mat, Y, p_light, p_eye, i, st.A[i], st.N[i])
+        rev = st.rev[i]
+        if fwd > 0.0 and math.isfinite(fwd) and math.isfinite(rev):
+            ratio[i], good[i] = rev / fwd, True
+
+
+def bidirectional(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, sel: np.ndarray,
+                  Y: Paths, M: int) -> Draft:  # fmt: skip
+    """Propose y for the chains in sel (n,) bool, into their rows of Y (see the module
+    docstring for the mutation and :class:`Draft` for the result)."""
+    n = X.L.shape[0]
+    mat, ld = ctx.scene.materials.kernel_data, ctx.lights.kernel_data
+    W, st = Walks.empty(2 * n), BidirState.empty(n)
+    bidir_propose(ctx.camera.data, mat, ld, M, bidir_eye(M), bidir_eye_walk(M), X, U, sel, Y,
+                  W, st)  # fmt: skip
+    walk(ctx, W, Y, U, mx.refl)
+    bidir_connect(mat, X, sel, Y, W, st)
+    vis = visible(ctx, Y, st.a, st.a + 1, st.need)
+    bidir_finish(mat, ld, M, X, mx, sel, Y, vis, st)
 
     def ratio_of(my: Measure) -> tuple[np.ndarray, np.ndarray]:
-        fwd = p_fwd * strategy_sum(ctx, Y, my, A, N)
-        good = ok & (my.lum > 0) & (fwd > 0) & np.isfinite(fwd) & np.isfinite(rev)
-        return np.where(good, rev / np.where(good, fwd, 1.0), 0.0), good
+        ratio, good = np.zeros(n), np.zeros(n, bool)
+        bidir_ratio(mat, Y, my.p_light, my.p_eye, np.ascontiguousarray(my.lum), st, ratio,
+                    good)  # fmt: skip
+        return ratio, good
 
-    return Draft(Y, ok, ratio_of)
+    return Draft(Y, st.ok, ratio_of)
 
 
 # ---- the lens subpath mutation ----------------------------------------------------------
-def lens_vertex(m: Measure, P: Paths) -> np.ndarray:
-    """(n,) index of the first non-specular vertex seen from the eye (the lens
-    subpath's end), -1 if none before vertex 0 ... i.e. the largest i < L-1 that
-    is not specular (vertex 0 counts as non-specular)."""
-    n, K = P.mid.shape
-    out = np.full(n, -1, np.int64)
-    for i in range(K):
-        cand = (i < P.L - 1) & ~m.spec[:, i]
-        out = np.where(cand, i, out)
-    return out
-
-
 def stratified_raster(key: np.ndarray, step: int, jitter: np.ndarray, width: int, height: int
                       ) -> np.ndarray:  # fmt: skip
     """(n, 2) unit-square image points for n chains at one step, stratified *across*
@@ -406,66 +451,70 @@ def stratified_raster(key: np.ndarray, step: int, jitter: np.ndarray, width: int
     return np.column_stack([(cx + jitter[:, 0]) / gx, (cy + jitter[:, 1]) / gy])
 
 
-def lens_applicable(ctx: SceneContext, P: Paths, m_: np.ndarray) -> np.ndarray:
-    """(n,) the lens subpath x_m .. x_{L-1} (m_ from :func:`lens_vertex`) can be
-    replaced: the path has a diffuse vertex to move and x_{m-1} to join it to
-    (the lens perturbation's and the lens subpath mutation's precondition)."""
-    rows = np.arange(P.L.size)
-    return (P.L >= 3) & (m_ >= 1) & nonspec(ctx, P, rows, np.maximum(m_ - 1, 0))
+@kernel
+def lens_subpath_start(cam, mat, M, X, spec, U, sel, Y, W, mv):
+    """Keep x_0 .. x_{mv-1} and start a camera ray through a fresh image point, to be
+    walked through specular bounces to the first non-specular vertex (written from
+    vertex mv on, eye first; :func:`lens_subpath_join` turns it around)."""
+    for i in range(X.L.shape[0]):
+        if not sel[i]:
+            W.ok[i] = False
+            continue
+        m_ = lens_vertex(X, spec, i)
+        mv[i] = m_
+        ok = lens_applicable(mat, X, i, m_)
+        limit = M - m_ if ok else 0  # new path: m kept + walk + camera <= M + 1
+        ok = ok and limit >= 1
+        if ok:
+            for v in range(m_):
+                copy_vtx(Y, i, v, X, v)
+        o = (cam.o[0], cam.o[1], cam.o[2])
+        d = raster_ray(cam, U[i, _RASTER_X] * cam.width, U[i, _RASTER_Y] * cam.height)
+        set_walk(W, i, i, o, d, limit if ok else 0, max(m_, 0), 1, _SUB_WALK, TO_DIFFUSE, ok)
+        Y.L[i] = 0
 
 
-def lens_perturbable(ctx: SceneContext, P: Paths, m_: np.ndarray) -> np.ndarray:
-    """(n,) the lens perturbation applies: the lens subpath joins x_{m-1}
-    (:func:`lens_applicable`), or it *is* the whole path, E S* L on an area light
-    (m = 0: an emitter seen directly or through specular surfaces). The perturbed
-    ray must then land on an emitter again. Without this a chain on such a path
-    (pool: the lamp reflected in the water) could only leave it by a bidirectional
-    mutation, which rarely succeeds there, and it put its whole run into one pixel
-    (pool 128x80: pixels of 60 where the reference has 1.5)."""
-    own = (P.L >= 2) & (m_ == 0) & (P.light[:, 0] >= 0) & ~is_delta_light(ctx, P.light[:, 0])
-    return lens_applicable(ctx, P, m_) | own
+@kernel
+def lens_subpath_join(cam, Y, W, mv, ok):
+    """Put the walked vertices in light order and the camera after them."""
+    for i in range(Y.L.shape[0]):
+        made = W.made[i]
+        ok[i] = W.ok[i] and made >= 1
+        if not ok[i]:
+            continue
+        m_ = mv[i]
+        for j in range(made // 2):
+            a, b = m_ + j, m_ + made - 1 - j
+            for c in range(3):
+                Y.p[i, a, c], Y.p[i, b, c] = Y.p[i, b, c], Y.p[i, a, c]
+                Y.ng[i, a, c], Y.ng[i, b, c] = Y.ng[i, b, c], Y.ng[i, a, c]
+                Y.ns[i, a, c], Y.ns[i, b, c] = Y.ns[i, b, c], Y.ns[i, a, c]
+            Y.mid[i, a], Y.mid[i, b] = Y.mid[i, b], Y.mid[i, a]
+            Y.light[i, a], Y.light[i, b] = Y.light[i, b], Y.light[i, a]
+        Lp = m_ + made + 1
+        put_vtx(Y.p, i, Lp - 1, (cam.o[0], cam.o[1], cam.o[2]))
+        put_vtx(Y.ng, i, Lp - 1, (0.0, 0.0, 0.0))
+        put_vtx(Y.ns, i, Lp - 1, (0.0, 0.0, 0.0))
+        Y.mid[i, Lp - 1], Y.light[i, Lp - 1] = 0, -1
+        Y.L[i] = Lp
 
 
-def lens_subpath_dims(M: int) -> int:
-    return 2 + 3 * (M + 1)
-
-
-def lens_subpath(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, M: int) -> Draft:
-    """Regenerate the lens subpath E S* D: a fresh image point (U[:, 0:2], uniform on
-    the unit square), traced through specular bounces to the first non-specular
-    vertex z, joined to x_{m-1}."""
+def lens_subpath(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, sel: np.ndarray,
+                 Y: Paths, M: int) -> Draft:  # fmt: skip
+    """Regenerate the lens subpath E S* D of the chains in sel: a fresh image point
+    (U[:, 0:2], uniform on the unit square), traced through specular bounces to the
+    first non-specular vertex z, joined to x_{m-1}."""
     n, K = X.mid.shape
+    cam, mat = ctx.camera.data, ctx.scene.materials.kernel_data
+    W = Walks.empty(n)
+    mv, ok = np.zeros(n, np.int64), np.zeros(n, bool)
+    lens_subpath_start(cam, mat, M, X, mx.spec, U, sel, Y, W, mv)
+    walk(ctx, W, Y, U, mx.refl)
+    lens_subpath_join(cam, Y, W, mv, ok)
+    ok &= visible(ctx, Y, mv - 1, mv, ok)
+    Y.L[sel & ~ok] = 0
     rows = np.arange(n)
-    m_ = lens_vertex(mx, X)  # the lens subpath is x_m .. x_{L-1}
-    ok = lens_applicable(ctx, X, m_)
-    raster = np.column_stack([U[:, 0] * ctx.camera.width, U[:, 1] * ctx.camera.height])
-    o, d = camera_ray(ctx, raster)
-    limit = np.where(ok, M - m_, 0)  # new path: m kept + walk + camera <= M + 1
-    ok &= limit >= 1
-    limit = np.where(ok, limit, 0)
-    V, g = walk(ctx, o, d, limit, U[:, 2:], stop_diffuse=True)
-    ok &= g & (V.L >= 1)
-    Lp = m_ + V.L + 1
-    Y = Paths.empty(n, K)
-    for i in range(K):
-        pre = ok & (i < m_)
-        if np.any(pre):
-            Y.set_vertex(rows[pre], i, X, rows[pre], i)
-    for j in range(V.K):
-        sel = ok & (j < V.L)
-        if np.any(sel):
-            Y.set_vertex(rows[sel], Lp[sel] - 2 - j, V, rows[sel], j)
-    last = ok
-    if np.any(last):
-        r = rows[last]
-        Y.p[r, Lp[r] - 1] = ctx.camera.o
-        Y.ng[r, Lp[r] - 1] = 0.0
-    Y.L[:] = np.where(ok, Lp, 0)
-    if np.any(ok):
-        r = rows[ok]
-        ok[r] = visible(ctx, Y, r, m_[r] - 1, m_[r])
-    Y.L[:] = np.where(ok, Lp, 0)
-    mi = np.clip(m_, 0, K - 1)
+    mi = np.clip(mv, 0, K - 1)
     rev = mx.p_eye[rows, mi]
 
     def ratio_of(my: Measure) -> tuple[np.ndarray, np.ndarray]:

@@ -41,36 +41,41 @@ shading to geometric cosine (J(a->b) = d omega_a / dA_b holds cos_g).
 Ratios f(y) T(y->x) / (f(x) T(x->y)) are unchanged as long as every new specular
 segment is traced, never connected, which all mutations here guarantee.
 
-``measure`` returns f~ (n, 3), the raster pixel, and for every vertex its area
-density when sampled from its light-side neighbour (``p_light``) and from its eye-side
-neighbour (``p_eye``), in the same reduced units (1 at specular vertices; a segment's
-density sits on its far end).
+``measure`` (one kernel, :func:`measure_paths`, a lane per path) returns f~ (n, 3), the
+raster pixel, and for every vertex its area density when sampled from its light-side
+neighbour (``p_light``) and from its eye-side neighbour (``p_eye``), in the same
+reduced units (1 at specular vertices; a segment's density sits on its far end).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+import math
+from typing import NamedTuple
 
 import numpy as np
 
-from .. import bsdfs
-from ..bsdfs import RADIANCE
-from ..frame import LUMINANCE, Frame, dot, to_local
-from ..scene.compiled import LIGHT_AREA, LIGHT_POINT, LIGHT_SPOT
+from .. import vecmath as vm
+from ..bsdfs import RADIANCE, bsdf_eval, bsdf_is_delta, bsdf_pdf, bsdf_sample
+from ..frame import LUMINANCE, dot, unit
+from ..jit import kernel, lane, scene_lane
+from ..light_lanes import emitted, pdf_emit_dir, pdf_emit_pos
+from ..scene.compiled import LIGHT_POINT, LIGHT_SPOT
 from .common import SceneContext
-from .connect import _emission_pdf_dir
+
+__all__ = ["LUMINANCE", "Measure", "Paths", "dot", "measure", "unit"]
 
 _EPS_T = 1.0 - 1e-12  # u1 that forces the transmission lobe of a dielectric
 
 
-@dataclass
-class Paths:
-    """n full paths of up to K vertices, in light order (vertex 0 on a light)."""
+class Paths(NamedTuple):
+    """n full paths of up to K vertices, in light order (vertex 0 on a light).
+
+    A NamedTuple of contiguous arrays, so kernels take it whole (dtypes fixed)."""
 
     L: np.ndarray  # (n,) int64 vertex count (0: no path)
-    p: np.ndarray  # (n, K, 3) positions (vertex L-1: the camera)
-    ng: np.ndarray  # (n, K, 3) geometric normals (zero for point/spot lights, camera)
-    ns: np.ndarray  # (n, K, 3) shading normals
+    p: np.ndarray  # (n, K, 3) float64 positions (vertex L-1: the camera)
+    ng: np.ndarray  # (n, K, 3) float64 geometric normals (zero: point/spot light, camera)
+    ns: np.ndarray  # (n, K, 3) float64 shading normals
     mid: np.ndarray  # (n, K) int32 material ids (surface vertices)
     light: np.ndarray  # (n, K) int32 light id at vertex 0, area light id of surfaces or -1
 
@@ -85,57 +90,18 @@ class Paths:
         return int(self.p.shape[1])
 
     def rows(self, idx: np.ndarray) -> Paths:
-        return Paths(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+        return Paths(*(a[idx] for a in self))
 
     def copy(self) -> Paths:
-        return Paths(**{f.name: getattr(self, f.name).copy() for f in fields(self)})
+        return Paths(*(a.copy() for a in self))
 
     def assign(self, idx: np.ndarray, other: Paths) -> None:
         """self[idx] = other (row-wise)."""
-        for f in fields(self):
-            getattr(self, f.name)[idx] = getattr(other, f.name)
-
-    def set_vertex(self, rows: np.ndarray, i: np.ndarray | int, src: Paths, srows, j) -> None:
-        """Vertex i of self[rows] = vertex j of src[srows] (per-lane i and j allowed)."""
-        for f in ("p", "ng", "ns", "mid", "light"):
-            getattr(self, f)[rows, i] = getattr(src, f)[srows, j]
+        for a, b in zip(self, other, strict=True):
+            a[idx] = b
 
 
-def specular(ctx: SceneContext, P: Paths) -> np.ndarray:
-    """(n, K) bool: interior vertices with a delta BSDF."""
-    n, K = P.mid.shape
-    idx = np.arange(K)[None, :]
-    interior = (idx >= 1) & (idx < P.L[:, None] - 1)
-    return interior & ctx.scene.materials.is_delta[P.mid]
-
-
-def is_delta_light(ctx: SceneContext, light: np.ndarray) -> np.ndarray:
-    kind = ctx.scene.lights.kind[np.maximum(light, 0)]
-    return (kind == LIGHT_POINT) | (kind == LIGHT_SPOT)
-
-
-def light_origin_pdf(ctx: SceneContext, light: np.ndarray) -> np.ndarray:
-    """Density of LightSampler.sample_le picking the light point (area or counting)."""
-    Lt = ctx.scene.lights
-    li = np.maximum(light, 0)
-    area = Lt.kind[li] == LIGHT_AREA
-    pmf = ctx.lights.pmf[li]
-    return np.where(light < 0, 0.0, np.where(area, pmf / np.where(area, Lt.area[li], 1.0), pmf))
-
-
-def emitted(ctx: SceneContext, light: np.ndarray, n_l: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """(n, 3) Le (area) or intensity (point/spot) leaving light vertex toward unit w."""
-    li = np.maximum(light, 0).astype(np.int64)
-    area = ctx.scene.lights.kind[li] == LIGHT_AREA
-    Le = np.where(area[:, None], ctx.lights.le_area(li, n_l, w), 0.0)
-    dl = is_delta_light(ctx, li)
-    if np.any(dl):
-        Le[dl] = ctx.lights.emitted_intensity(li[dl], w[dl])
-    return np.where((light >= 0)[:, None], Le, 0.0)
-
-
-@dataclass
-class Measure:
+class Measure(NamedTuple):
     F: np.ndarray  # (n, 3) reduced contribution f~ (0 where invalid)
     pixel: np.ndarray  # (n,) int64 raster pixel (-1: outside / invalid)
     raster: np.ndarray  # (n, 2) continuous raster position of the camera edge
@@ -146,164 +112,273 @@ class Measure:
     lobe: np.ndarray  # (n, K) lobe probability at specular vertices (1 elsewhere)
     scale: np.ndarray  # (n, K) etendue factor e_i = (1/eta_it^2) / R_i at specular vertices
 
+    @staticmethod
+    def empty(n: int, K: int) -> Measure:
+        return Measure(np.zeros((n, 3)), np.full(n, -1, np.int64), np.zeros((n, 2)),
+                       np.zeros((n, K)), np.zeros((n, K)), np.zeros((n, K), bool),
+                       np.zeros((n, K), bool), np.ones((n, K)), np.ones((n, K)))  # fmt: skip
+
     @property
     def lum(self) -> np.ndarray:
         return self.F @ LUMINANCE
 
+    def rows(self, idx: np.ndarray) -> Measure:
+        return Measure(*(a[idx] for a in self))
 
-def _shading_factor(ns, ng, wo, wi) -> np.ndarray:
-    """R = |wo.ng| |wi.ns| / (|wo.ns| |wi.ng|) (wo toward the eye, wi toward the
-    light; 0 where a direction lies in the surface): BDPT's importance-mode shading
-    correction at this vertex, the same expression as subpath.shading_correction."""
-    num = np.abs(dot(wo, ng)) * np.abs(dot(wi, ns))
-    den = np.abs(dot(wo, ns)) * np.abs(dot(wi, ng))
-    return np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    def assign(self, idx: np.ndarray, other: Measure) -> None:
+        for a, b in zip(self, other, strict=True):
+            a[idx] = b
 
 
-def _bsdf_pdf(ctx, mid, ns, wo, wi) -> np.ndarray:
-    frame = Frame(ns)
-    return bsdfs.pdf(ctx.scene.materials, mid, frame.to_local(wo), frame.to_local(wi))
+# ---- lanes: one path vertex / edge --------------------------------------------------------
+# The camera seen as a path's last vertex. camera.py gains the same lanes (raster_of,
+# camera_pdf_dir) on the bdpt13 branch; these go when both are merged.
+@scene_lane
+def cam_raster(cam, d):
+    """(px, py, inside, cos) of unit world direction d from the pinhole (as
+    Camera.raster_of_direction; px, py are computed with z := 1 behind the camera)."""
+    R = cam.R
+    x = d[0] * R[0, 0] + d[1] * R[1, 0] + d[2] * R[2, 0]
+    y = d[0] * R[0, 1] + d[1] * R[1, 1] + d[2] * R[2, 1]
+    z = d[0] * R[0, 2] + d[1] * R[1, 2] + d[2] * R[2, 2]
+    safe = z if z > 0.0 else 1.0
+    px = (1.0 - x / safe / cam.tan_x) * 0.5 * cam.width
+    py = (1.0 - y / safe / cam.tan_y) * 0.5 * cam.height
+    inside = z > 0.0 and px >= 0.0 and px < cam.width and py >= 0.0 and py < cam.height
+    return px, py, inside, z
+
+
+@scene_lane
+def cam_pdf(cam, d):
+    """Solid-angle pdf of camera direction d by uniform raster sampling, 1 / (A cos^3)."""
+    _, _, inside, c = cam_raster(cam, d)
+    if not inside:
+        return 0.0
+    return 1.0 / ((2.0 * cam.tan_x) * (2.0 * cam.tan_y) * (c * c * c))
+
+
+@lane
+def vtx(a, i, j):
+    """Vertex j of path i of an (n, K, 3) array, as a tuple."""
+    return (a[i, j, 0], a[i, j, 1], a[i, j, 2])
+
+
+@lane
+def put_vtx(a, i, j, v):
+    a[i, j, 0], a[i, j, 1], a[i, j, 2] = v[0], v[1], v[2]
+
+
+@scene_lane
+def edge(P, i, j):
+    """(w, d2): unit direction from vertex j to j + 1 of path i and the squared length."""
+    e = vm.sub(vtx(P.p, i, j + 1), vtx(P.p, i, j))
+    d2 = max(vm.dot(e, e), 1e-300)
+    r = math.sqrt(d2)
+    return (e[0] / r, e[1] / r, e[2] / r), d2
+
+
+@lane
+def abs_cos(n, w):
+    return abs(vm.dot(n, w))
+
+
+@lane
+def shading_factor(ns, ng, wo, wi):
+    """R = |wo.ng| |wi.ns| / (|wo.ns| |wi.ng|) (wo toward the eye, wi toward the light;
+    0 where a direction lies in the surface): BDPT's importance-mode shading correction
+    at this vertex, the same expression as subpath.shading_correction."""
+    num = abs(vm.dot(wo, ng)) * abs(vm.dot(wi, ns))
+    den = abs(vm.dot(wo, ns)) * abs(vm.dot(wi, ng))
+    return num / den if den > 0.0 else 0.0
+
+
+@scene_lane
+def local_pdf(mat, m, ns, wo, wi):
+    """bsdf_pdf of world directions in the shading frame of ns."""
+    s, t = vm.coordinate_system(ns)
+    return bsdf_pdf(mat, m, vm.to_local(s, t, ns, wo), vm.to_local(s, t, ns, wi))
+
+
+@scene_lane
+def delta_light(ld, light):
+    if light < 0:
+        return False
+    k = ld.kind[light]
+    return k in (LIGHT_POINT, LIGHT_SPOT)
+
+
+@scene_lane
+def is_spec(mat, P, i, j):
+    """Vertex j of path i is an interior vertex with a delta BSDF."""
+    return j >= 1 and j < P.L[i] - 1 and bsdf_is_delta(mat, P.mid[i, j])
+
+
+@scene_lane
+def specular_vertex(mat, P, i, j):
+    """The forced-lobe sample at specular vertex j: (lobe, coef, scale, refl, good)."""
+    wo, _ = edge(P, i, j)
+    w_in, _ = edge(P, i, j - 1)
+    wi = vm.neg(w_in)
+    ns, ng = vtx(P.ns, i, j), vtx(P.ng, i, j)
+    same = vm.dot(wo, ns) * vm.dot(wi, ns) > 0.0
+    s, t = vm.coordinate_system(ns)
+    u1 = 0.0 if same else _EPS_T
+    _, _, pdf, weight, _, transmission, eta, valid = bsdf_sample(
+        mat, P.mid[i, j], vm.to_local(s, t, ns, wo), u1, 0.0, 0.0, RADIANCE
+    )
+    R = shading_factor(ns, ng, wo, wi)
+    good = valid and transmission != same and R > 0.0
+    if not good:
+        return 0.0, (0.0, 0.0, 0.0), 1.0, same
+    e = 1.0 / (max(eta, 1e-300) ** 2 * R)
+    return pdf, vm.scale(weight, pdf), e, same
+
+
+# ---- the measure kernel -----------------------------------------------------------------
+@scene_lane
+def contribution(cam, mat, ld, P, i, m):
+    """f~ of path i (writes the specular vertices' lobe, scale, refl into m) and its
+    raster point: (F, px, py, inside). F is not yet checked for validity."""
+    L = P.L[i]
+    light0 = P.light[i, 0]
+    dl0 = delta_light(ld, light0)
+    w0, _ = edge(P, i, 0)
+    F = emitted(ld, light0, vtx(P.ng, i, 0), w0)
+    in_dl_chain = dl0
+    for v in range(1, L):
+        live = v < L - 1
+        w_prev, d2_prev = edge(P, i, v - 1)
+        sp = live and m.spec[i, v]
+        # edge (v-1, v): the Jacobian of vertex v-1 seen from v, if v ends a segment
+        if not sp and not m.spec[i, v - 1]:
+            ng = vtx(P.ng, i, v - 1)
+            c = abs_cos(ng, w_prev) if vm.dot(ng, ng) > 0.0 else 1.0
+            F = vm.scale(F, c / d2_prev)
+        if not live:
+            F = vm.scale(F, cam_pdf(cam, vm.neg(w_prev)))  # We cos = 1 / (A cos^3)
+            continue
+        if sp:
+            lobe, coef, e, same = specular_vertex(mat, P, i, v)
+            m.lobe[i, v], m.scale[i, v], m.refl[i, v] = lobe, e, same
+            F = vm.mul(F, coef)
+            if in_dl_chain:
+                F = vm.scale(F, 1.0 / e)
+            continue
+        # the far end of a delta light's specular chain: f / J(a->b) has no cos
+        # there (J(a->b) = d omega_a / dA_b holds it), unlike f / J(b->a)
+        dl_end = in_dl_chain and v >= 2
+        in_dl_chain = False
+        wo, _ = edge(P, i, v)
+        wi = vm.neg(w_prev)
+        ns, ng = vtx(P.ns, i, v), vtx(P.ng, i, v)
+        s, t = vm.coordinate_system(ns)
+        f = bsdf_eval(mat, P.mid[i, v], vm.to_local(s, t, ns, wo), vm.to_local(s, t, ns, wi))
+        cos_s, cos_g = abs_cos(ns, wi), abs_cos(ng, wi)
+        cos_in = cos_s / (cos_g if cos_g > 0.0 else math.inf) if dl_end else cos_s
+        F = vm.mul(F, vm.scale(f, cos_in))
+    w_cam, _ = edge(P, i, L - 2)
+    px, py, inside, _ = cam_raster(cam, vm.neg(w_cam))
+    return F, px, py, inside
+
+
+@scene_lane
+def light_densities(mat, ld, P, i, m):
+    """p_light: each vertex's reduced area density when sampled from its light side."""
+    L = P.L[i]
+    light0 = P.light[i, 0]
+    dl0 = delta_light(ld, light0)
+    m.p_light[i, 0] = pdf_emit_pos(ld, light0)
+    acc, E, cos_a, nsp, src_dl = 0.0, 1.0, 1.0, 0, dl0
+    for v in range(1, L - 1):
+        w_prev, d2_prev = edge(P, i, v - 1)
+        if v == 1:  # the direction pdf at the segment's light end
+            pdf = pdf_emit_dir(ld, max(light0, 0), vtx(P.ng, i, 0), w_prev)
+            acc, E, cos_a, nsp = pdf, 1.0, abs_cos(vtx(P.ng, i, 0), w_prev), 0
+        elif not m.spec[i, v - 1]:
+            w_pp, _ = edge(P, i, v - 2)
+            pdf = local_pdf(mat, P.mid[i, v - 1], vtx(P.ns, i, v - 1), vm.neg(w_pp), w_prev)
+            acc, E, cos_a, nsp = pdf, 1.0, abs_cos(vtx(P.ng, i, v - 1), w_prev), 0
+            src_dl = False
+        else:
+            acc, E, nsp = acc * m.lobe[i, v - 1], E * m.scale[i, v - 1], nsp + 1
+        cos_b = abs_cos(vtx(P.ng, i, v), w_prev)
+        if m.spec[i, v]:
+            val = 1.0
+        elif nsp == 0:
+            val = acc * cos_b / d2_prev
+        else:
+            val = acc * (1.0 if src_dl else E * cos_b / max(cos_a, 1e-300))
+        m.p_light[i, v] = val if math.isfinite(val) else 0.0
+
+
+@scene_lane
+def eye_densities(cam, mat, ld, P, i, m):
+    """p_eye: each vertex's reduced area density when sampled from its eye side."""
+    L = P.L[i]
+    m.p_eye[i, L - 1] = 1.0
+    acc, nsp = 0.0, 0
+    for v in range(L - 2, -1, -1):
+        w, d2 = edge(P, i, v)
+        nxt_cam = v + 1 == L - 1
+        if nxt_cam:
+            acc, nsp = cam_pdf(cam, vm.neg(w)), 0
+        elif not m.spec[i, v + 1]:
+            w_n, _ = edge(P, i, v + 1)
+            acc, nsp = local_pdf(mat, P.mid[i, v + 1], vtx(P.ns, i, v + 1), w_n, vm.neg(w)), 0
+        else:
+            acc, nsp = acc * m.lobe[i, v + 1], nsp + 1
+        if m.spec[i, v]:
+            val = 1.0
+        elif nsp == 0:
+            val = acc * abs_cos(vtx(P.ng, i, v), w) / d2
+        else:
+            val = acc
+        if v == 0 and delta_light(ld, P.light[i, 0]):
+            val = 0.0
+        m.p_eye[i, v] = val if math.isfinite(val) else 0.0
+
+
+@kernel
+def measure_paths(cam, mat, ld, P, densities, m):
+    """Fill Measure m for every path of P (see the module docstring)."""
+    K = P.p.shape[1]
+    for i in range(P.L.shape[0]):
+        L = P.L[i]
+        n_spec = 0
+        for j in range(K):
+            sp = is_spec(mat, P, i, j)
+            if sp:
+                n_spec += 1
+            m.spec[i, j], m.refl[i, j] = sp, False
+            m.lobe[i, j], m.scale[i, j], m.p_light[i, j], m.p_eye[i, j] = 1.0, 1.0, 0.0, 0.0
+        m.pixel[i] = -1
+        m.F[i, 0], m.F[i, 1], m.F[i, 2], m.raster[i, 0], m.raster[i, 1] = 0.0, 0.0, 0.0, 0.0, 0.0
+        if L < 2:
+            continue
+        F, px, py, ok = contribution(cam, mat, ld, P, i, m)
+        m.raster[i, 0], m.raster[i, 1] = px, py
+        # A delta light joined to the pinhole by nothing but specular vertices (L = 2,
+        # or L S* E) is a point-to-point path: it carries a Dirac in the image, which
+        # no renderer (nor our BDPT) counts. Its f~ would be finite but w.r.t. a
+        # counting measure, an atom the chains would pile onto (box_diffuse: the point
+        # light's image block z = +236 before this).
+        ok = ok and not (delta_light(ld, P.light[i, 0]) and n_spec == L - 2)
+        ok = ok and vm.is_finite3(F) and min(F[0], min(F[1], F[2])) >= 0.0
+        if ok:
+            m.F[i, 0], m.F[i, 1], m.F[i, 2] = F
+            if vm.max3(F) > 0.0:
+                x = min(max(int(px), 0), cam.width - 1)
+                y = min(max(int(py), 0), cam.height - 1)
+                m.pixel[i] = y * cam.width + x
+        if densities:
+            light_densities(mat, ld, P, i, m)
+            eye_densities(cam, mat, ld, P, i, m)
 
 
 def measure(ctx: SceneContext, P: Paths, densities: bool = True) -> Measure:
     """f~, pixel and the per-vertex densities of paths P (see the module docstring)."""
-    mt = ctx.scene.materials
-    cam = ctx.camera
     n, K = P.mid.shape
-    rows = np.arange(n)
-    L = P.L
-    ok = L >= 2
-    Kl = int(np.clip(L.max() if n else 2, 2, K))  # loops stop at the longest path
-    spec = specular(ctx, P)
-    # Edges i -> i+1 (toward the eye): direction, squared length.
-    e = P.p[:, 1:] - P.p[:, :-1]  # (n, K-1, 3)
-    d2 = np.maximum(dot(e, e), 1e-300)
-    w = e / np.sqrt(d2)[..., None]  # unit, from i to i+1
-    # Specular vertices: forced-lobe samples give lobe probability, coefficient, scaling.
-    lobe = np.ones((n, K))
-    coef = np.ones((n, K, 3))
-    scale = np.ones((n, K))
-    refl = np.zeros((n, K), bool)
-    for i in range(1, Kl - 1):
-        m = spec[:, i]
-        if not np.any(m):
-            continue
-        idx = rows[m]
-        wo, wi = w[idx, i], -w[idx, i - 1]  # toward the eye side, toward the light side
-        ns = P.ns[idx, i]
-        same = dot(wo, ns) * dot(wi, ns) > 0
-        u1 = np.where(same, 0.0, _EPS_T)
-        bs = bsdfs.sample(mt, P.mid[idx, i], to_local(ns, wo), u1, np.zeros((idx.size, 2)),
-                          RADIANCE)  # fmt: skip
-        good = bs.valid & (bs.transmission != same)
-        R = _shading_factor(ns, P.ng[idx, i], wo, wi)
-        good &= R > 0  # a direction in the surface: a null set, f = 0 there
-        lobe[idx, i] = np.where(good, bs.pdf, 0.0)
-        coef[idx, i] = np.where(good[:, None], bs.weight * bs.pdf[:, None], 0.0)
-        e = 1.0 / (np.maximum(bs.eta, 1e-300) ** 2 * np.where(R > 0, R, 1.0))
-        scale[idx, i] = np.where(good, e, 1.0)
-        refl[idx, i] = same
-    # ---- f~ -------------------------------------------------------------------------
-    F = np.ones((n, 3))
-    lid0 = P.light[:, 0]
-    dl0 = is_delta_light(ctx, lid0) & (lid0 >= 0)
-    F *= emitted(ctx, lid0, P.ng[:, 0], w[:, 0])
-    in_dl_chain = dl0.copy()
-    for i in range(1, Kl):
-        live = i < L - 1  # interior vertex
-        is_cam = i == L - 1
-        # edge (i-1, i): Jacobian of vertex i-1 seen from i, if i is a segment end
-        end = is_cam | (live & ~spec[:, i])
-        cos = np.abs(dot(P.ng[:, i - 1], w[:, i - 1]))
-        cos = np.where(dot(P.ng[:, i - 1], P.ng[:, i - 1]) > 0, cos, 1.0)
-        J = cos / d2[:, i - 1]
-        F *= np.where(((i < L) & end & ~spec[:, i - 1])[:, None], J[:, None], 1.0)
-        if i < K - 1:
-            sp = live & spec[:, i]
-            F *= np.where(sp[:, None], coef[:, i], 1.0)
-            # the far end of a delta light's specular chain: f / J(a->b) has no cos
-            # there (J(a->b) = d omega_a / dA_b holds it), unlike f / J(b->a)
-            dl_end = in_dl_chain & live & ~spec[:, i] & (i >= 2)
-            in_dl_chain &= sp | ~live
-            F /= np.where(sp & in_dl_chain, scale[:, i], 1.0)[:, None]
-            ds = live & ~spec[:, i]
-            if np.any(ds):
-                idx = rows[ds]
-                wo, wi = w[idx, i], -w[idx, i - 1]
-                ns = P.ns[idx, i]
-                frame = Frame(ns)
-                f = bsdfs.eval(mt, P.mid[idx, i], frame.to_local(wo), frame.to_local(wi), RADIANCE)
-                cos_s = np.abs(dot(ns, wi))
-                cos_g = np.abs(dot(P.ng[idx, i], wi))
-                cos_in = np.where(dl_end[idx], cos_s / np.where(cos_g > 0, cos_g, np.inf), cos_s)
-                F[idx] *= f * cos_in[:, None]
-        if np.any(is_cam):
-            idx = rows[is_cam]
-            F[idx] *= cam.pdf_direction(-w[idx, i - 1])[:, None]  # We cos = 1 / (A cos^3)
-    # raster position of the camera edge
-    last = np.clip(L - 2, 0, K - 2)
-    d_cam = -w[rows, last]
-    px, py, inside = cam.raster_of_direction(d_cam)
-    ok &= inside
-    # A delta light joined to the pinhole by nothing but specular vertices (L = 2, or
-    # L S* E) is a point-to-point path: it carries a Dirac in the image, which no
-    # renderer (nor our BDPT) counts. Its f~ would be finite but w.r.t. a counting
-    # measure, an atom the chains would pile onto (box_diffuse: the point light's
-    # image block z = +236 before this).
-    ok &= ~(dl0 & (spec.sum(axis=1) == np.maximum(L - 2, 0)))  # every interior specular
-    F = np.where((ok & np.isfinite(F).all(axis=1) & (F.min(axis=1) >= 0))[:, None], F, 0.0)
-    pixel = np.where(ok & (F.max(axis=1) > 0), cam.pixel_index(px, py), -1)
-    raster = np.column_stack([px, py])
-    if not densities:
-        return Measure(F, pixel, raster, np.zeros((n, K)), np.zeros((n, K)), spec, refl, lobe,
-                       scale)  # fmt: skip
-    # ---- p_light: densities sampled from the light side ------------------------------------
-    p_light = np.zeros((n, K))
-    p_light[:, 0] = light_origin_pdf(ctx, lid0)
-    acc, E, cos_a, nsp = np.zeros(n), np.ones(n), np.ones(n), np.zeros(n, np.int64)
-    src_dl = dl0
-    for i in range(1, Kl):
-        prev_end = (i - 1 == 0) | ~spec[:, i - 1]
-        # direction pdf at i-1 toward i
-        if i - 1 == 0:
-            pdf = _emission_pdf_dir(ctx, np.maximum(lid0, 0).astype(np.int64), P.ng[:, 0], w[:, 0])
-        else:
-            pdf = _bsdf_pdf(ctx, P.mid[:, i - 1], P.ns[:, i - 1], -w[:, i - 2], w[:, i - 1])
-        cos_prev = np.abs(dot(P.ng[:, i - 1], w[:, i - 1]))
-        acc = np.where(prev_end, pdf, acc * lobe[:, i - 1])
-        E = np.where(prev_end, 1.0, E * scale[:, i - 1])
-        cos_a = np.where(prev_end, cos_prev, cos_a)
-        nsp = np.where(prev_end, 0, nsp + 1)
-        src_dl = dl0 if i == 1 else np.where(prev_end, False, src_dl)
-        cos_b = np.abs(dot(P.ng[:, i], w[:, i - 1]))
-        direct = acc * cos_b / d2[:, i - 1]
-        chain = acc * np.where(src_dl, 1.0, E * cos_b / np.maximum(cos_a, 1e-300))
-        val = np.where(nsp == 0, direct, chain)
-        val = np.where(spec[:, i], 1.0, val)
-        p_light[:, i] = np.where((i < L - 1), val, 0.0)
-    # ---- p_eye: densities sampled from the eye side --------------------------------------
-    p_eye = np.zeros((n, K))
-    p_eye[rows, np.clip(L - 1, 0, K - 1)] = 1.0
-    acc, nsp = np.zeros(n), np.zeros(n, np.int64)
-    for i in range(Kl - 2, -1, -1):
-        live = i <= L - 2
-        nxt_cam = i + 1 == L - 1
-        nxt_end = nxt_cam | ~spec[:, i + 1]
-        pdf_cam = cam.pdf_direction(-w[:, i])
-        if i + 2 <= K - 1:
-            pdf_s = _bsdf_pdf(ctx, P.mid[:, i + 1], P.ns[:, i + 1], w[:, i + 1], -w[:, i])
-        else:
-            pdf_s = np.zeros(n)
-        pdf = np.where(nxt_cam, pdf_cam, pdf_s)
-        acc = np.where(nxt_end, pdf, acc * lobe[:, i + 1])
-        nsp = np.where(nxt_end, 0, nsp + 1)
-        cos_i = np.abs(dot(P.ng[:, i], w[:, i]))
-        direct = acc * cos_i / d2[:, i]
-        val = np.where(nsp == 0, direct, acc)
-        val = np.where(spec[:, i], 1.0, val)
-        if i == 0:
-            val = np.where(dl0, 0.0, val)
-        p_eye[:, i] = np.where(live, val, p_eye[:, i])
-    p_light = np.where(np.isfinite(p_light), p_light, 0.0)
-    p_eye = np.where(np.isfinite(p_eye), p_eye, 0.0)
-    return Measure(F, pixel, raster, p_light, p_eye, spec, refl, lobe, scale)
+    m = Measure.empty(n, K)
+    measure_paths(ctx.camera.data, ctx.scene.materials.kernel_data, ctx.lights.kernel_data,
+                  P, densities, m)  # fmt: skip
+    return m
