@@ -44,17 +44,17 @@ not bias.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-from ..film import Film
+from ..film import Film, deposit
 from ..jit import kernel
-from ..streams import uniform
 from . import mlt_mutations as mm
 from . import mlt_perturb as mp
 from .common import SceneContext
-from .mlt_layout import Step, step_dims
+from .mlt_layout import Step, step_dims, step_uniforms
 from .mlt_path import Measure, Paths, measure
 from .pss import DOMAIN_CHAIN, DOMAIN_LENS_STRATA, stream_keys
 from .subpath import camera_dims, camera_subpaths, light_dims, light_subpaths
@@ -107,24 +107,40 @@ def applicable(ctx: SceneContext, P: Paths, m: Measure) -> np.ndarray:
 
 
 @kernel
-def step_uniforms(keys, step, D, head, body):
-    """Block ``step`` of every chain's stream, pss.uniforms(keys, step, D) (the same
-    bits), split at Step.MUTATION: head (n, 2) and the mutation's numbers body."""
-    base = np.uint64(step) * np.uint64(D)
-    h = head.shape[1]
-    for i in range(keys.shape[0]):
-        for j in range(D):
-            x = uniform(keys[i], base + np.uint64(j))
-            if j < h:
-                head[i, j] = x
-            else:
-                body[i, j - h] = x
+def metropolis(ok, ratio, lum_x, lum_y, u_acc, mx, my, sums, stats, a, wy, wx, acc, bad):
+    """Accept y with a = min(1, f(y) T(y->x) / (f(x) T(x->y))) (ratio: the T ratio,
+    ok: y is a valid proposal), splat y (weight a) and x (1 - a) as C / f, in lane
+    order, y's first; accept where u_acc < a. bad[0] counts the proposals whose
+    luminance or ratio is not finite (rejected: ratio_of cannot see a NaN, NaN > 0
+    being False, so they are counted from the measure itself)."""
+    n = ok.shape[0]
+    for i in range(n):
+        r, Iy, Ix = ratio[i], lum_y[i] if ok[i] else 0.0, lum_x[i]
+        if not (math.isfinite(lum_y[i]) and math.isfinite(r)):
+            bad[0] += 1
+            Iy, r = 0.0, 0.0
+        num = Iy * r
+        ai = min(1.0, num / Ix) if Ix > 0.0 else 1.0
+        if not (ok[i] and num > 0.0 and math.isfinite(ai)):
+            ai = 0.0
+        a[i] = ai
+        wy[i] = ai / Iy if Iy > 0.0 else 0.0
+        wx[i] = (1.0 - ai) / Ix if Ix > 0.0 else 0.0
+        acc[i] = u_acc[i] < ai
+    for i in range(n):
+        if my.pixel[i] >= 0 and wy[i] > 0.0:
+            w = wy[i]
+            deposit(sums, stats, my.pixel[i], my.F[i, 0] * w, my.F[i, 1] * w, my.F[i, 2] * w)
+    for i in range(n):
+        if mx.pixel[i] >= 0 and wx[i] > 0.0:
+            w = wx[i]
+            deposit(sums, stats, mx.pixel[i], mx.F[i, 0] * w, mx.F[i, 1] * w, mx.F[i, 2] * w)
 
 
 @kernel
 def accept_rows(acc, X, Y, mx, my):
-    """X[i] = Y[i] and mx[i] = my[i] where acc[i]."""
-    K = X.p.shape[1]
+    """X[i] = Y[i] and mx[i] = my[i] where acc[i] (the vertices past Y's L are never
+    read: every reader stops at L)."""
     for i in range(acc.shape[0]):
         if not acc[i]:
             continue
@@ -132,7 +148,7 @@ def accept_rows(acc, X, Y, mx, my):
         for c in range(3):
             mx.F[i, c] = my.F[i, c]
         mx.raster[i, 0], mx.raster[i, 1] = my.raster[i, 0], my.raster[i, 1]
-        for v in range(K):
+        for v in range(Y.L[i]):
             X.mid[i, v], X.light[i, v] = Y.mid[i, v], Y.light[i, v]
             for c in range(3):
                 X.p[i, v, c], X.ng[i, v, c], X.ns[i, v, c] = (
@@ -247,6 +263,7 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
     Y = Paths.empty(n, X.K)  # the proposals, a row per chain (reused: rows are rewritten)
     k0, k_acc, k_mut = int(Step.KIND), int(Step.ACCEPT), int(Step.MUTATION)
     head, u = np.zeros((n, k_mut)), np.zeros((n, D - k_mut))
+    a, wy, wx, acc = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, bool)
     W_, H_ = ctx.camera.width, ctx.camera.height
     for step in range(n_mutations):
         step_uniforms(keys, step, D, head, u)
@@ -297,24 +314,11 @@ def run_chains(ctx: SceneContext, s: Any, chains: np.ndarray, start: np.ndarray,
             py = selection_probs(probs, app_y)
             lanes = np.arange(n)
             ratio = np.where(ok, ratio * (py[lanes, kind] / px[lanes, kind]), ratio)
-        I_x = mx.lum
-        I_y = np.where(ok, my.lum, 0.0)
-        # a NaN measure fails ratio_of (NaN > 0 is False): count it from the measure itself
-        bad = ~np.isfinite(my.lum) | ~np.isfinite(ratio)
-        counts["nonfinite"] += float(np.count_nonzero(bad))
-        I_y = np.where(bad, 0.0, I_y)
-        ratio = np.where(bad, 0.0, ratio)
-        num = I_y * ratio
-        a = np.where(I_x > 0, np.minimum(1.0, num / np.where(I_x > 0, I_x, 1.0)), 1.0)
-        a = np.where(ok & (num > 0), a, 0.0)
-        a = np.where(np.isfinite(a), a, 0.0)
-        wy = np.where(I_y > 0, a / np.where(I_y > 0, I_y, 1.0), 0.0)
-        wx = np.where(I_x > 0, (1.0 - a) / np.where(I_x > 0, I_x, 1.0), 0.0)
-        sy = (my.pixel >= 0) & (wy > 0)
-        sx = (mx.pixel >= 0) & (wx > 0)
-        film.add(my.pixel[sy], my.F[sy] * wy[sy, None])
-        film.add(mx.pixel[sx], mx.F[sx] * wx[sx, None])
-        acc = head[:, k_acc] < a
+        bad = np.zeros(1, np.int64)
+        metropolis(ok, ratio, np.ascontiguousarray(mx.lum), np.ascontiguousarray(my.lum),
+                   head[:, k_acc].copy(), mx, my, film.sums, film.stats, a, wy, wx, acc,
+                   bad)  # fmt: skip
+        counts["nonfinite"] += float(bad[0])
         accept_rows(acc, X, Y, mx, my)
         if app_x is not None:
             app_x[acc] = app_y[acc]

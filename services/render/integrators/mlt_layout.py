@@ -11,6 +11,11 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+import numpy as np
+
+from ..jit import kernel
+from ..streams import uniform
+
 PER_HIT = 3  # per hit of a walk: the BSDF's lobe and two direction numbers
 
 
@@ -72,3 +77,18 @@ def multichain_dims(M: int) -> int:
 
 def step_dims(M: int) -> int:
     return int(Step.MUTATION) + max(bidir_dims(M), lens_subpath_dims(M), multichain_dims(M))
+
+
+@kernel
+def step_uniforms(keys, step, D, head, body):
+    """Block ``step`` of every chain's stream, pss.uniforms(keys, step, D) (the same
+    bits), split at Step.MUTATION: head (n, 2) and the mutation's numbers body."""
+    base = np.uint64(step) * np.uint64(D)
+    h = head.shape[1]
+    for i in range(keys.shape[0]):
+        for j in range(D):
+            x = uniform(keys[i], base + np.uint64(j))
+            if j < h:
+                head[i, j] = x
+            else:
+                body[i, j - h] = x

@@ -46,10 +46,9 @@ from ..jit import kernel, lane, scene_lane
 from ..light_lanes import sample_emit_dir, sample_le
 from ..scene.compiled import LIGHT_AREA
 from .common import SceneContext
-from .mlt_layout import Bidir, LensSubpath, bidir_eye, bidir_eye_walk
+from .mlt_layout import Bidir, LensSubpath, bidir_eye, bidir_eye_walk, step_uniforms
 from .mlt_path import Measure, Paths, delta_light, put_vtx, vtx
-from .mlt_walk import SAMPLE, TO_DIFFUSE, Walks, visible, walk
-from .pss import uniforms
+from .mlt_walk import SAMPLE, TO_DIFFUSE, visible, walk, walks
 
 RatioOf = Callable[[Measure], tuple[np.ndarray, np.ndarray]]
 # the layout's offsets as plain ints: numba folds them into the kernels
@@ -413,7 +412,7 @@ def bidirectional(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, sel: 
     docstring for the mutation and :class:`Draft` for the result)."""
     n = X.L.shape[0]
     mat, ld = ctx.scene.materials.kernel_data, ctx.lights.kernel_data
-    W, st = Walks.empty(2 * n), BidirState.empty(n)
+    W, st = walks(2 * n), BidirState.empty(n)
     bidir_propose(ctx.camera.data, mat, ld, M, bidir_eye(M), bidir_eye_walk(M), X, U, sel, Y,
                   W, st)  # fmt: skip
     walk(ctx, W, Y, U, mx.refl)
@@ -446,7 +445,9 @@ def stratified_raster(key: np.ndarray, step: int, jitter: np.ndarray, width: int
     n = jitter.shape[0]
     gx = max(1, int(round(np.sqrt(n * width / max(height, 1)))))
     gy = -(-n // gx)
-    perm = np.argsort(uniforms(key, step, gx * gy)[0], kind="stable")[:n]
+    u = np.zeros((1, gx * gy))
+    step_uniforms(key, step, gx * gy, np.zeros((1, 0)), u)
+    perm = np.argsort(u[0], kind="stable")[:n]
     cx, cy = perm % gx, perm // gx
     return np.column_stack([(cx + jitter[:, 0]) / gx, (cy + jitter[:, 1]) / gy])
 
@@ -506,7 +507,7 @@ def lens_subpath(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, sel: n
     first non-specular vertex z, joined to x_{m-1}."""
     n, K = X.mid.shape
     cam, mat = ctx.camera.data, ctx.scene.materials.kernel_data
-    W = Walks.empty(n)
+    W = walks(n)
     mv, ok = np.zeros(n, np.int64), np.zeros(n, bool)
     lens_subpath_start(cam, mat, M, X, mx.spec, U, sel, Y, W, mv)
     walk(ctx, W, Y, U, mx.refl)

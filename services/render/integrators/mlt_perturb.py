@@ -34,7 +34,7 @@ from .common import SceneContext
 from .mlt_layout import Perturb
 from .mlt_mutations import Draft, copy_row, lens_perturbable, lens_vertex, set_walk
 from .mlt_path import Measure, Paths, cam_pdf, delta_light, vtx
-from .mlt_walk import RETRACE, Walks, visible, walk
+from .mlt_walk import RETRACE, Walks, visible, walk, walks
 
 _RADIUS, _ANGLE, _CHAINS = int(Perturb.RADIUS), int(Perturb.ANGLE), int(Perturb.CHAINS)
 
@@ -159,7 +159,7 @@ def _lens_part(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, sel: np.
                Y: Paths, r1: float, r2: float, multichain: bool
                ) -> tuple[Walks, np.ndarray]:  # fmt: skip
     n = X.L.shape[0]
-    W, mv = Walks.empty(n), np.zeros(n, np.int64)
+    W, mv = walks(n), np.zeros(n, np.int64)
     lens_start(ctx.camera.data, ctx.scene.materials.kernel_data, ctx.lights.kernel_data, X, mx,
                np.ascontiguousarray(mx.lum), U, r1, r2, multichain, sel, Y, W, mv)  # fmt: skip
     walk(ctx, W, Y, U, mx.refl)
@@ -241,7 +241,7 @@ def caustic(ctx: SceneContext, X: Paths, mx: Measure, U: np.ndarray, sel: np.nda
     sequence to the vertex z seen by the camera, and join z to the camera."""
     n = X.L.shape[0]
     ld = ctx.lights.kernel_data
-    W = Walks.empty(n)
+    W = walks(n)
     c, z = np.zeros(n, np.int64), np.zeros(n, np.int64)
     caustic_start(ld, X, mx, np.ascontiguousarray(mx.lum), U, th1, th2, sel, Y, W, c, z)
     walk(ctx, W, Y, U, mx.refl)

@@ -20,6 +20,7 @@ rule kept. ``made[w]`` counts the hits written.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -65,9 +66,19 @@ class Rays(NamedTuple):
     d: np.ndarray  # (k, 3) float64 direction
 
 
-def _rays(k: int) -> Rays:
+@lru_cache(maxsize=4)
+def _rays(k: int, which: int) -> Rays:
+    """Ray buffers, reused from walk to walk (every row is written before it is read)."""
     f = np.float32
     return Rays(np.zeros(k, np.int64), np.zeros((k, 3), f), np.zeros((k, 3), f), np.zeros((k, 3)))
+
+
+@lru_cache(maxsize=2)
+def walks(m: int) -> Walks:
+    """A Walks buffer for m walks, shared by the mutations of a step, which run one
+    after the other and each set every walk's ok (and the rest where ok) before
+    tracing. One render at a time per process, as the executors run them."""
+    return Walks.empty(m)
 
 
 @lane
@@ -146,7 +157,7 @@ def walk(ctx: SceneContext, W: Walks, Y: Paths, U: np.ndarray, refl: np.ndarray)
     accel = ctx.accel
     mat, geo = ctx.scene.materials.kernel_data, accel.geo
     m = W.row.shape[0]
-    R, Q = _rays(m), _rays(m)
+    R, Q = _rays(m, 0), _rays(m, 1)
     count = np.zeros(1, np.int64)
     walk_start(W, R, count)
     k, j = int(count[0]), 0
