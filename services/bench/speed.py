@@ -7,7 +7,8 @@ Tables (markdown on stdout, and ``--out DIR/speed.md`` + ``speed.json``):
 2. pssmlt and mmlt on cornell and door, 1 and 2 workers: mutations/s (chain phase only,
    bootstrap excluded), acceptance, Embree share.
 3. samples/s of our pt against Mitsuba 3's llvm_ad_rgb ``path`` on the same exported XML
-   scene, same resolution and max_depth, same machine, one after the other in this run.
+   scene, same resolution and max_depth, same machine, alternated ``--repeat`` times in
+   this run (medians, with each pair's ratio and the load average).
 4. a 1M-triangle heightfield (PLY, loaded via a native scene file): load time, BVH build,
    a small render, and peak RSS (in a fresh subprocess).
 5. equal-time relMSE on door for pt, bdpt, pssmlt, mmlt and Mitsuba 3's path
@@ -89,7 +90,12 @@ def mlt_table(
     return rows
 
 
-def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple | None) -> list[dict]:
+def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple | None,
+                  repeat: int = 1) -> list[dict]:  # fmt: skip
+    """Our pt and Mitsuba 3's path on the same exported XML, alternated ``repeat`` times
+    in this run (the machine's load drifts: a ratio is only fair between neighbours),
+    reported as medians; ``ratios`` lists each pair's ratio, ``load`` the 1-min load
+    average before each pair."""
     from .references import export_for_mitsuba, mitsuba_renders, mitsuba_variant
 
     if mitsuba_variant() is None:
@@ -100,20 +106,27 @@ def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple | 
         s = kernel.RenderSettings(integrator="pt", seed=1, width=res and res[0],
                                   height=res and res[1])  # fmt: skip
         w, h, depth = s.resolved(scene)
-        with Pool(workers, inline=False) as pool:
+        ours, theirs, loads, shares = [], [], [], []
+        with Pool(workers, inline=False) as pool, tempfile.TemporaryDirectory() as tmp:
             pool.warm(scene, s)
-            r = render_for_budget(pool, scene, s, seconds)
-        ours = r.counts["samples"] / r.wall_seconds
-        with tempfile.TemporaryDirectory() as tmp:
             xml = export_for_mitsuba(name, Path(tmp), w, h)
             _, t16 = mitsuba_renders(xml, 16, [0])
             spp = max(16, int(16 / max(t16, 1e-6) * seconds))
-            imgs, t = mitsuba_renders(xml, spp, [1])
-        theirs = spp * w * h / t
+            for _ in range(max(1, repeat)):
+                loads.append(os.getloadavg()[0])
+                r = render_for_budget(pool, scene, s, seconds)
+                ours.append(r.counts["samples"] / r.wall_seconds)
+                shares.append(r.timing["embree_share"])
+                imgs, t = mitsuba_renders(xml, spp, [1])
+                theirs.append(spp * w * h / t)
+        ratios = [a / b for a, b in zip(ours, theirs, strict=True)]
         rows.append({"scene": name, "res": f"{w}x{h}", "max_depth": depth, "workers": workers,
-                     "ours_samples_per_s": ours, "ours_spp": r.settings.spp,
-                     "mitsuba_samples_per_s": theirs, "mitsuba_spp": spp,
-                     "ratio": ours / theirs,
+                     "ours_samples_per_s": float(np.median(ours)), "ours_spp": r.settings.spp,
+                     "ours_embree_share": float(np.median(shares)),
+                     "mitsuba_samples_per_s": float(np.median(theirs)), "mitsuba_spp": spp,
+                     "ratio": float(np.median(ratios)),
+                     "ratios": " ".join(f"{x:.3f}" for x in ratios),
+                     "load": " ".join(f"{x:.1f}" for x in loads),
                      "mean_ratio": float(np.mean(r.image) / np.mean(imgs))})  # fmt: skip
         print(f"  mitsuba {name}: {rows[-1]}", file=sys.stderr, flush=True)
     return rows
@@ -261,6 +274,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", nargs="+", default=["cornell", "door"])
     p.add_argument("--width", type=int)
     p.add_argument("--height", type=int)
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="alternate our pt and Mitsuba this many times (table 3; medians)",
+    )
     p.add_argument("--budgets", type=float, nargs="+", default=[60.0, 240.0])
     p.add_argument("--eq-res", type=int, nargs=2, default=[144, 80], metavar=("W", "H"))
     eq = ["pt", "bdpt", "pssmlt", "mmlt", "mlt", "mitsuba"]
@@ -284,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
              ("mlt", "2. MLT mutations/s (issue 3)",
               lambda: mlt_table(a.scenes, a.workers, a.seconds, res)),
              ("mitsuba", f"3. pt vs Mitsuba 3 llvm_ad_rgb path, {nw_max} workers (issue 2)",
-              lambda: mitsuba_table(a.scenes, nw_max, a.seconds, res)),
+              lambda: mitsuba_table(a.scenes, nw_max, a.seconds, res, a.repeat)),
              ("mesh", "4. 1M-triangle scene (issue 2)", lambda: [big_mesh_table()]),
              ("equal", f"5. equal-time relMSE on door {a.eq_res[0]}x{a.eq_res[1]}, "
                        f"{nw_max} workers (issue 3)",

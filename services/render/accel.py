@@ -18,7 +18,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from . import embree_mesh
+from . import embree_mesh, embree_query
 from . import vecmath as vm
 from .jit import kernel, lane, scene_lane
 from .scene.compiled import CompiledScene
@@ -224,45 +224,62 @@ class Accel:
         self.tri_degenerate = self.geo.degenerate
         self.rays = 0
         self.embree_seconds = 0.0
-        # The BVH is built lazily on the first query: build it now so that its
-        # cost is not charged to the first render batch.
-        self.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), None, "INTERSECT")
+        # The BVH is built lazily on the first query (embreex commits the scene): build
+        # it now so that its cost is not charged to the first render batch.
+        self._embree.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))
+        self._packets = embree_query.packets(handle)
 
-    def run(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray | None, query: str) -> object:
-        """One timed Embree call on float32 rays (``embreex``'s ``scene.run``)."""
+    def intersect_rays(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray | None,
+                       prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> None:  # fmt: skip
+        """One timed Embree closest-hit query. o, d: (n, 3) float32 C-contiguous, d
+        unit; tmax: (n,) float32 or None. Writes prim (n,) int32 (-1: miss) and the
+        barycentrics u, v (n,) float32."""
         t0 = time.perf_counter()
-        dists = None if tmax is None else tmax.astype(np.float32)
-        out = self._embree.run(o, d, dists=dists, query=query, output=query == "INTERSECT")
+        if self._packets is not None:
+            self._packets.intersect(o, d, tmax, prim, u, v)
+        elif o.shape[0]:  # embreex writes the hit distances into its dists: a copy
+            dists = None if tmax is None else np.array(tmax, np.float32)
+            out: Any = self._embree.run(o, d, dists=dists, query="INTERSECT", output=True)
+            prim[:], u[:], v[:] = out["primID"], out["u"], out["v"]
         self.embree_seconds += time.perf_counter() - t0
         self.rays += o.shape[0]
-        return out
+
+    def occluded_rays(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray,
+                      visible: np.ndarray) -> None:  # fmt: skip
+        """One timed Embree occlusion query: visible (n,) bool is True where nothing
+        blocks o + t d for t in (0, tmax). o, d: (n, 3), tmax (n,), all float32."""
+        t0 = time.perf_counter()
+        if self._packets is not None:
+            self._packets.occluded(o, d, tmax, visible)
+        elif o.shape[0]:
+            visible[:] = np.asarray(self._embree.run(o, d, dists=tmax, query="OCCLUDED")) != 0
+        self.embree_seconds += time.perf_counter() - t0
+        self.rays += o.shape[0]
 
     def intersect(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray | None = None) -> Hit:
         """Closest hits of rays o + t d, d unit. o, d: (n, 3) float64."""
         n = o.shape[0]
-        out: Any
-        if n == 0:
-            o = d = np.zeros((0, 3))
-            out = {"primID": np.zeros(0, np.int32), "u": np.zeros(0, np.float32),
-                   "v": np.zeros(0, np.float32)}  # fmt: skip
-        else:
-            out = self.run(o.astype(np.float32), d.astype(np.float32), tmax, "INTERSECT")
+        o64 = np.ascontiguousarray(o, dtype=np.float64).reshape(n, 3)
+        d64 = np.ascontiguousarray(d, dtype=np.float64).reshape(n, 3)
+        prim_raw, u, v = np.empty(n, np.int32), np.empty(n, np.float32), np.empty(n, np.float32)
+        t32 = None if tmax is None else np.ascontiguousarray(tmax, dtype=np.float32)
+        self.intersect_rays(o64.astype(np.float32), d64.astype(np.float32), t32, prim_raw, u, v)
         valid, t, prim = np.empty(n, bool), np.empty(n), np.empty(n, np.int64)
         p, ng, ns = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
         mat, light = np.empty(n, np.int32), np.empty(n, np.int32)
-        u, v = out["u"], out["v"]
-        o64 = np.ascontiguousarray(o, dtype=np.float64)
-        d64 = np.ascontiguousarray(d, dtype=np.float64)
-        _hits(self.geo, o64, d64, out["primID"], u, v, valid, t, prim, p, ng, ns, mat, light)
+        _hits(self.geo, o64, d64, prim_raw, u, v, valid, t, prim, p, ng, ns, mat, light)
         bary = np.column_stack([u, v]).astype(np.float64)
         return Hit(valid, t, prim, p, ng, ns, bary, mat, light, self.scene)
 
     def occluded(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray) -> np.ndarray:
         """(n,) bool: something blocks o + t d for t in (0, tmax). d unit, float64."""
-        if o.shape[0] == 0:
-            return np.zeros(0, bool)
-        out = self.run(o.astype(np.float32), d.astype(np.float32), tmax, "OCCLUDED")
-        return np.asarray(out) == 0
+        n = o.shape[0]
+        visible = np.empty(n, bool)
+        f32 = np.float32
+        self.occluded_rays(np.ascontiguousarray(o, dtype=f32).reshape(n, 3),
+                           np.ascontiguousarray(d, dtype=f32).reshape(n, 3),
+                           np.ascontiguousarray(tmax, dtype=f32).reshape(n), visible)  # fmt: skip
+        return ~visible
 
     def visible(self, p: np.ndarray, ng_p: np.ndarray, q: np.ndarray, ng_q: np.ndarray | None
                 ) -> np.ndarray:  # fmt: skip

@@ -64,6 +64,12 @@ def _library() -> Any:
     return lib
 
 
+def library() -> Any:
+    """The ctypes handle of the libembree4 embreex loaded, or None (for the query
+    kernels of :mod:`.embree_query`, which look up their entry points in it)."""
+    return _library()
+
+
 def new_scene() -> tuple[Any, int | None]:
     """A fresh ``embreex`` scene (default flags: robust) and its RTCScene handle, or
     None for the handle if this embreex's object layout is not the one we know."""

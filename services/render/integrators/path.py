@@ -87,6 +87,15 @@ class Shadows(NamedTuple):
     L: np.ndarray  # (k, 3) float64 the unoccluded contribution beta f cos Li w / pdf
 
 
+class Hits(NamedTuple):
+    """What Embree writes: the closest hits of the paths' rays, the shadow rays' fate."""
+
+    prim: np.ndarray  # (k,) int32 triangle id, -1 on a miss
+    u: np.ndarray  # (k,) float32 Embree barycentrics
+    v: np.ndarray  # (k,) float32
+    visible: np.ndarray  # (k,) bool the shadow ray is unblocked
+
+
 def _paths(n: int) -> Paths:
     z3 = np.zeros((n, 3))
     return Paths(np.zeros(n, np.int64), np.zeros(n, np.int64), z3, np.zeros((n, 3), np.float32),
@@ -101,12 +110,14 @@ def _shadows(n: int) -> Shadows:
 
 
 @lru_cache(maxsize=2)
-def _buffers(n: int) -> tuple[Paths, Paths, Shadows]:
+def _buffers(n: int) -> tuple[Paths, Paths, Shadows, Hits]:
     """The loop state's buffers for batches of n paths, reused from batch to batch instead
     of allocated and page-faulted again (every kernel writes a row before it reads it, so
     nothing leaks from one batch into the next). One render at a time per process, as
     the executors run them."""
-    return _paths(n), _paths(n), _shadows(n)
+    hits = Hits(np.zeros(n, np.int32), np.zeros(n, np.float32), np.zeros(n, np.float32),
+                np.zeros(n, bool))  # fmt: skip
+    return _paths(n), _paths(n), _shadows(n), hits
 
 
 @lane
@@ -235,10 +246,10 @@ def shade(geo, mat, ld, has_env, has_lights, key, dims, depth, max_depth,
 
 
 @kernel
-def add_visible(S, n, occluded, L):
-    """Add each shadow ray's contribution where Embree found it unblocked (-1)."""
+def add_visible(S, n, visible, L):
+    """Add each shadow ray's contribution where Embree found it unblocked."""
     for i in range(n):
-        if occluded[i] != 0:
+        if visible[i]:
             slot = S.slot[i]
             for c in range(3):
                 L[slot, c] += S.L[i, c]
@@ -251,22 +262,22 @@ def trace_paths(ctx: SceneContext, s0: int, n: int, key: np.uint64, max_depth: i
     accel, lights = ctx.accel, ctx.lights
     dims = sample_dims(max_depth)
     L = np.zeros((n, 3))
-    P, Q, S = _buffers(n)
+    P, Q, S, H = _buffers(n)
     counts = np.zeros(3, np.int64)
     camera_rays(ctx.camera.data, key, dims, s0, ctx.camera.n_pixels, P)
     k, vertices = n, 0
     mat, ld, geo = ctx.scene.materials.kernel_data, lights.kernel_data, accel.geo
     has_env, has_lights = bool(lights.env_ids.size), not lights.empty
     for depth in range(max_depth):
-        hit = accel.run(P.o32[:k], P.d32[:k], None, "INTERSECT")
-        prim, hu, hv = hit["primID"], hit["u"], hit["v"]  # type: ignore[index]
+        prim, hu, hv = H.prim[:k], H.u[:k], H.v[:k]
+        accel.intersect_rays(P.o32[:k], P.d32[:k], None, prim, hu, hv)
         shade(geo, mat, ld, has_env, has_lights, key, dims, depth, max_depth,
               prim, hu, hv, P, Q, S, L, counts)  # fmt: skip
         k, m, hits = (int(c) for c in counts)
         vertices += hits
         if m:
-            occ = accel.run(S.o32[:m], S.d32[:m], S.tmax[:m], "OCCLUDED")
-            add_visible(S, m, np.asarray(occ), L)
+            accel.occluded_rays(S.o32[:m], S.d32[:m], S.tmax[:m], H.visible[:m])
+            add_visible(S, m, H.visible, L)
         if k == 0:
             break
         P, Q = Q, P
