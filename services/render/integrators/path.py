@@ -127,12 +127,21 @@ def _put(a, i, v):
 
 @kernel
 def camera_rays(cam, key, dims, s0, n_pix, P):
-    """Start one path per sample s0 + i, i < P.slot.shape[0], at its pixel."""
+    """Start one path per sample s0 + i, i < P.slot.shape[0], at its pixel
+    (s0 + i) % n_pix, n_pix = cam.width * cam.height (row-major)."""
+    x, y = (s0 % n_pix) % cam.width, (s0 % n_pix) // cam.width
     for i in range(P.slot.shape[0]):
         s = s0 + i
         base = np.uint64(s) * np.uint64(dims)
-        px = (s % n_pix) % cam.width + uniform(key, base + np.uint64(Dim.PIXEL_X))
-        py = (s % n_pix) // cam.width + uniform(key, base + np.uint64(Dim.PIXEL_Y))
+        px = x + uniform(key, base + np.uint64(Dim.PIXEL_X))
+        py = y + uniform(key, base + np.uint64(Dim.PIXEL_Y))
+        # The next sample's pixel, stepped rather than divided out of s (three 64-bit
+        # integer divisions per lane).
+        x += 1
+        if x == cam.width:
+            x, y = 0, y + 1
+            if y == cam.height:
+                y = 0
         d = raster_ray(cam, px, py)
         P.slot[i], P.sample[i] = i, s
         _put(P.d, i, d)
