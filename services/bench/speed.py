@@ -39,14 +39,14 @@ def _scene(name: str) -> Any:
 
 
 def pt_table(
-    scenes: list[str], workers: list[int], seconds: float, res: tuple | None
+    scenes: list[str], workers: list[int], seconds: float, res: tuple[int, int] | None
 ) -> list[dict]:
     rows = []
     for name in scenes:
         scene = _scene(name)
         for nw in workers:
-            s = kernel.RenderSettings(integrator="pt", seed=1, width=res and res[0],
-                                      height=res and res[1])  # fmt: skip
+            s = kernel.RenderSettings(integrator="pt", seed=1, width=res[0] if res else None,
+                                      height=res[1] if res else None)  # fmt: skip
             with Pool(nw, inline=False) as pool:
                 pool.warm(scene, s)
                 r = render_for_budget(pool, scene, s, seconds)
@@ -62,15 +62,15 @@ def pt_table(
 
 
 def mlt_table(
-    scenes: list[str], workers: list[int], seconds: float, res: tuple | None
+    scenes: list[str], workers: list[int], seconds: float, res: tuple[int, int] | None
 ) -> list[dict]:
     rows = []
     for name in scenes:
         scene = _scene(name)
         for integ in ("pssmlt", "mmlt"):
             for nw in workers:
-                s = kernel.RenderSettings(integrator=integ, seed=1, width=res and res[0],
-                                          height=res and res[1])  # fmt: skip
+                s = kernel.RenderSettings(integrator=integ, seed=1, width=res[0] if res else None,
+                                          height=res[1] if res else None)  # fmt: skip
                 with Pool(nw, inline=False) as pool:
                     pool.warm(scene, s)
                     r = render_for_budget(pool, scene, s, seconds)
@@ -90,7 +90,7 @@ def mlt_table(
     return rows
 
 
-def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple | None,
+def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple[int, int] | None,
                   repeat: int = 1) -> list[dict]:  # fmt: skip
     """Our pt and Mitsuba 3's path on the same exported XML, alternated ``repeat`` times
     in this run (the machine's load drifts: a ratio is only fair between neighbours),
@@ -103,8 +103,8 @@ def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple | 
     rows = []
     for name in scenes:
         scene = _scene(name)
-        s = kernel.RenderSettings(integrator="pt", seed=1, width=res and res[0],
-                                  height=res and res[1])  # fmt: skip
+        s = kernel.RenderSettings(integrator="pt", seed=1, width=res[0] if res else None,
+                                  height=res[1] if res else None)  # fmt: skip
         w, h, depth = s.resolved(scene)
         ours, theirs, loads, shares = [], [], [], []
         with Pool(workers, inline=False) as pool, tempfile.TemporaryDirectory() as tmp:

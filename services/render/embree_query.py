@@ -81,7 +81,7 @@ def intersect_packets(fn, scene, K, valid, f, w, o, d, tfar, has_tfar, prim, u, 
     for b in range(0, n, K):
         m = min(K, n - b)
         _load_packet(K, b, m, valid, f, w, o, d, tfar, has_tfar)
-        _packet_call(fn, valid, scene, w)
+        _packet_call(fn, valid, scene, w)  # type: ignore[call-arg]
         for j in range(m):
             p = w[PRIM_ID * K + j]
             prim[b + j] = -1 if p == INVALID else np.int32(p)
@@ -96,7 +96,7 @@ def occluded_packets(fn, scene, K, valid, f, w, o, d, tfar, visible):
     for b in range(0, n, K):
         m = min(K, n - b)
         _load_packet(K, b, m, valid, f, w, o, d, tfar, True)
-        _packet_call(fn, valid, scene, w)
+        _packet_call(fn, valid, scene, w)  # type: ignore[call-arg]
         for j in range(m):
             visible[b + j] = not (f[TFAR * K + j] < 0.0)
 
