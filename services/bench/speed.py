@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -95,8 +96,10 @@ def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple[in
     """Our pt and Mitsuba 3's path on the same exported XML, alternated ``repeat`` times
     in this run (the machine's load drifts: a ratio is only fair between neighbours),
     reported as medians; ``ratios`` lists each pair's ratio, ``load`` the 1-min load
-    average before each pair."""
-    from .references import export_for_mitsuba, mitsuba_renders, mitsuba_variant
+    average before each pair. ``cpu_ratio`` compares samples per CPU-second (our
+    workers' CPU time against Mitsuba's process CPU time over the same renders): on a
+    shared machine it does not depend on the share of the cores each side was given."""
+    from .references import export_for_mitsuba, mitsuba_variant
 
     if mitsuba_variant() is None:
         return [{"scene": s, "note": "Mitsuba 3 llvm_ad_rgb unavailable"} for s in scenes]
@@ -106,30 +109,77 @@ def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple[in
         s = kernel.RenderSettings(integrator="pt", seed=1, width=res[0] if res else None,
                                   height=res[1] if res else None)  # fmt: skip
         w, h, depth = s.resolved(scene)
-        ours, theirs, loads, shares = [], [], [], []
+        ours, theirs, ours_cpu, theirs_cpu, loads, shares = [], [], [], [], [], []
         with Pool(workers, inline=False) as pool, tempfile.TemporaryDirectory() as tmp:
             pool.warm(scene, s)
-            xml = export_for_mitsuba(name, Path(tmp), w, h)
-            _, t16 = mitsuba_renders(xml, 16, [0])
-            spp = max(16, int(16 / max(t16, 1e-6) * seconds))
+            mi = _Mitsuba(export_for_mitsuba(name, Path(tmp), w, h))
+            spp = max(16, int(16 / max(mi.render(16, seed=0)[1], 1e-6) * seconds))
             for _ in range(max(1, repeat)):
                 loads.append(os.getloadavg()[0])
+                c0 = _pool_cpu(pool)
                 r = render_for_budget(pool, scene, s, seconds)
+                c1 = _pool_cpu(pool)
                 ours.append(r.counts["samples"] / r.wall_seconds)
+                ours_cpu.append(r.counts["samples"] / max(c1 - c0, 1e-9))
                 shares.append(r.timing["embree_share"])
-                imgs, t = mitsuba_renders(xml, spp, [1])
-                theirs.append(spp * w * h / t)
+                img, wall, cpu = mi.render(spp)
+                theirs.append(spp * w * h / wall)
+                theirs_cpu.append(spp * w * h / cpu)
         ratios = [a / b for a, b in zip(ours, theirs, strict=True)]
+        cpu_ratios = [a / b for a, b in zip(ours_cpu, theirs_cpu, strict=True)]
+        med = lambda x: float(np.median(x))  # noqa: E731
         rows.append({"scene": name, "res": f"{w}x{h}", "max_depth": depth, "workers": workers,
-                     "ours_samples_per_s": float(np.median(ours)), "ours_spp": r.settings.spp,
-                     "ours_embree_share": float(np.median(shares)),
-                     "mitsuba_samples_per_s": float(np.median(theirs)), "mitsuba_spp": spp,
-                     "ratio": float(np.median(ratios)),
-                     "ratios": " ".join(f"{x:.3f}" for x in ratios),
+                     "ours_samples_per_s": med(ours), "ours_spp": r.settings.spp,
+                     "ours_embree_share": med(shares),
+                     "mitsuba_samples_per_s": med(theirs), "mitsuba_spp": spp,
+                     "ratio": med(ratios), "ratios": " ".join(f"{x:.3f}" for x in ratios),
+                     "ours_samples_per_cpu_s": med(ours_cpu),
+                     "mitsuba_samples_per_cpu_s": med(theirs_cpu),
+                     "cpu_ratio": med(cpu_ratios),
+                     "cpu_ratios": " ".join(f"{x:.3f}" for x in cpu_ratios),
                      "load": " ".join(f"{x:.1f}" for x in loads),
-                     "mean_ratio": float(np.mean(r.image) / np.mean(imgs))})  # fmt: skip
+                     "mean_ratio": float(np.mean(r.image) / np.mean(img))})  # fmt: skip
         print(f"  mitsuba {name}: {rows[-1]}", file=sys.stderr, flush=True)
     return rows
+
+
+class _Mitsuba:
+    """Mitsuba 3's llvm_ad_rgb ``path`` on one XML scene, loaded and JIT-warmed once."""
+
+    def __init__(self, xml: Path) -> None:
+        import mitsuba
+
+        mitsuba.set_variant("llvm_ad_rgb")
+        self.mi: Any = mitsuba
+        self.scene = self.mi.load_file(str(xml))
+        np.array(self.mi.render(self.scene, spp=1, seed=0))  # JIT warm-up, not timed
+
+    def render(self, spp: int, seed: int = 1) -> tuple[np.ndarray, float, float]:
+        """(H, W, 3) float64 image, wall seconds, CPU seconds of this process (Mitsuba's
+        threads run in it; our pool's workers are other processes)."""
+        c0, t0 = _self_cpu(), time.perf_counter()
+        img = np.array(self.mi.render(self.scene, spp=spp, seed=seed), dtype=np.float64)
+        return img[..., :3], time.perf_counter() - t0, _self_cpu() - c0
+
+
+def _self_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _pool_cpu(pool: Pool) -> float:
+    """CPU seconds the pool's worker processes have used so far (from /proc)."""
+    procs = getattr(pool._ex, "_processes", None) or {}
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in list(procs):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return total
 
 
 _BIG_CHILD = r"""
