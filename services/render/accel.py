@@ -1,7 +1,9 @@
-"""Ray traversal: the only module that queries embreex, and hit reconstruction.
+"""Ray traversal: the integrators' only way to Embree, and hit reconstruction.
 
 The Embree scene is built once from whole arrays (one indexed triangle geometry,
-uploaded by :mod:`.embree_mesh`) and queried in float32 batches. Hit points and normals
+uploaded by :mod:`.embree_mesh`) and queried in float32 batches, as ray packets from
+:mod:`.embree_query`'s kernels (embreex's ``scene.run`` where its object layout is not
+the proven one). Hit points and normals
 are rebuilt in float64 from Embree's (primID, u, v) and the scene's own vertices
 (:func:`surface`), so only the traversal itself is float32. Because embreex's tnear is
 fixed at 0, every secondary ray origin is offset along the geometric normal
