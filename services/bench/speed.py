@@ -8,7 +8,8 @@ Tables (markdown on stdout, and ``--out DIR/speed.md`` + ``speed.json``):
 2. pssmlt and mmlt on cornell and door, 1 and 2 workers: mutations/s (chain phase only,
    bootstrap excluded), acceptance, Embree share.
 3. samples/s of our pt against Mitsuba 3's llvm_ad_rgb ``path`` on the same exported XML
-   scene, same resolution and max_depth, same machine, one after the other in this run.
+   scene, same resolution and max_depth, same machine, alternated ``--repeat`` times in
+   this run (medians, with each pair's ratio and the load average).
 4. a 1M-triangle heightfield (PLY, loaded via a native scene file): load time, BVH build,
    a small render, and peak RSS (in a fresh subprocess).
 5. equal-time relMSE on door for pt, bdpt, pssmlt, mmlt and Mitsuba 3's path
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -42,7 +44,7 @@ def _scene(name: str) -> Any:
 
 
 def pt_table(
-    scenes: list[str], workers: list[int], seconds: float, res: tuple | None,
+    scenes: list[str], workers: list[int], seconds: float, res: tuple[int, int] | None,
     integrator: str = "pt",
 ) -> list[dict]:  # fmt: skip
     """Throughput of a sampled integrator (pt or bdpt) for a time budget."""
@@ -50,8 +52,9 @@ def pt_table(
     for name in scenes:
         scene = _scene(name)
         for nw in workers:
-            s = kernel.RenderSettings(integrator=integrator, seed=1, width=res and res[0],
-                                      height=res and res[1])  # fmt: skip
+            s = kernel.RenderSettings(integrator=integrator, seed=1,
+                                      width=res[0] if res else None,
+                                      height=res[1] if res else None)  # fmt: skip
             with Pool(nw, inline=False) as pool:
                 pool.warm(scene, s)
                 r = render_for_budget(pool, scene, s, seconds)
@@ -68,15 +71,15 @@ def pt_table(
 
 
 def mlt_table(
-    scenes: list[str], workers: list[int], seconds: float, res: tuple | None
+    scenes: list[str], workers: list[int], seconds: float, res: tuple[int, int] | None
 ) -> list[dict]:
     rows = []
     for name in scenes:
         scene = _scene(name)
         for integ in ("pssmlt", "mmlt"):
             for nw in workers:
-                s = kernel.RenderSettings(integrator=integ, seed=1, width=res and res[0],
-                                          height=res and res[1])  # fmt: skip
+                s = kernel.RenderSettings(integrator=integ, seed=1, width=res[0] if res else None,
+                                          height=res[1] if res else None)  # fmt: skip
                 with Pool(nw, inline=False) as pool:
                     pool.warm(scene, s)
                     r = render_for_budget(pool, scene, s, seconds)
@@ -96,34 +99,95 @@ def mlt_table(
     return rows
 
 
-def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple | None) -> list[dict]:
-    from .references import export_for_mitsuba, mitsuba_renders, mitsuba_variant
+def mitsuba_table(scenes: list[str], workers: int, seconds: float, res: tuple[int, int] | None,
+                  repeat: int = 1) -> list[dict]:  # fmt: skip
+    """Our pt and Mitsuba 3's path on the same exported XML, alternated ``repeat`` times
+    in this run (the machine's load drifts: a ratio is only fair between neighbours),
+    reported as medians; ``ratios`` lists each pair's ratio, ``load`` the 1-min load
+    average before each pair. ``cpu_ratio`` compares samples per CPU-second (our
+    workers' CPU time against Mitsuba's process CPU time over the same renders): on a
+    shared machine it does not depend on the share of the cores each side was given."""
+    from .references import export_for_mitsuba, mitsuba_variant
 
     if mitsuba_variant() is None:
         return [{"scene": s, "note": "Mitsuba 3 llvm_ad_rgb unavailable"} for s in scenes]
     rows = []
     for name in scenes:
         scene = _scene(name)
-        s = kernel.RenderSettings(integrator="pt", seed=1, width=res and res[0],
-                                  height=res and res[1])  # fmt: skip
+        s = kernel.RenderSettings(integrator="pt", seed=1, width=res[0] if res else None,
+                                  height=res[1] if res else None)  # fmt: skip
         w, h, depth = s.resolved(scene)
-        with Pool(workers, inline=False) as pool:
+        ours, theirs, ours_cpu, theirs_cpu, loads, shares = [], [], [], [], [], []
+        with Pool(workers, inline=False) as pool, tempfile.TemporaryDirectory() as tmp:
             pool.warm(scene, s)
-            r = render_for_budget(pool, scene, s, seconds)
-        ours = r.counts["samples"] / r.wall_seconds
-        with tempfile.TemporaryDirectory() as tmp:
-            xml = export_for_mitsuba(name, Path(tmp), w, h)
-            _, t16 = mitsuba_renders(xml, 16, [0])
-            spp = max(16, int(16 / max(t16, 1e-6) * seconds))
-            imgs, t = mitsuba_renders(xml, spp, [1])
-        theirs = spp * w * h / t
+            mi = _Mitsuba(export_for_mitsuba(name, Path(tmp), w, h))
+            spp = max(16, int(16 / max(mi.render(16, seed=0)[1], 1e-6) * seconds))
+            for _ in range(max(1, repeat)):
+                loads.append(os.getloadavg()[0])
+                c0 = _pool_cpu(pool)
+                r = render_for_budget(pool, scene, s, seconds)
+                c1 = _pool_cpu(pool)
+                ours.append(r.counts["samples"] / r.wall_seconds)
+                ours_cpu.append(r.counts["samples"] / max(c1 - c0, 1e-9))
+                shares.append(r.timing["embree_share"])
+                img, wall, cpu = mi.render(spp)
+                theirs.append(spp * w * h / wall)
+                theirs_cpu.append(spp * w * h / cpu)
+        ratios = [a / b for a, b in zip(ours, theirs, strict=True)]
+        cpu_ratios = [a / b for a, b in zip(ours_cpu, theirs_cpu, strict=True)]
+        med = lambda x: float(np.median(x))  # noqa: E731
         rows.append({"scene": name, "res": f"{w}x{h}", "max_depth": depth, "workers": workers,
-                     "ours_samples_per_s": ours, "ours_spp": r.settings.spp,
-                     "mitsuba_samples_per_s": theirs, "mitsuba_spp": spp,
-                     "ratio": ours / theirs,
-                     "mean_ratio": float(np.mean(r.image) / np.mean(imgs))})  # fmt: skip
+                     "ours_samples_per_s": med(ours), "ours_spp": r.settings.spp,
+                     "ours_embree_share": med(shares),
+                     "mitsuba_samples_per_s": med(theirs), "mitsuba_spp": spp,
+                     "ratio": med(ratios), "ratios": " ".join(f"{x:.3f}" for x in ratios),
+                     "ours_samples_per_cpu_s": med(ours_cpu),
+                     "mitsuba_samples_per_cpu_s": med(theirs_cpu),
+                     "cpu_ratio": med(cpu_ratios),
+                     "cpu_ratios": " ".join(f"{x:.3f}" for x in cpu_ratios),
+                     "load": " ".join(f"{x:.1f}" for x in loads),
+                     "mean_ratio": float(np.mean(r.image) / np.mean(img))})  # fmt: skip
         print(f"  mitsuba {name}: {rows[-1]}", file=sys.stderr, flush=True)
     return rows
+
+
+class _Mitsuba:
+    """Mitsuba 3's llvm_ad_rgb ``path`` on one XML scene, loaded and JIT-warmed once."""
+
+    def __init__(self, xml: Path) -> None:
+        import mitsuba
+
+        mitsuba.set_variant("llvm_ad_rgb")
+        self.mi: Any = mitsuba
+        self.scene = self.mi.load_file(str(xml))
+        np.array(self.mi.render(self.scene, spp=1, seed=0))  # JIT warm-up, not timed
+
+    def render(self, spp: int, seed: int = 1) -> tuple[np.ndarray, float, float]:
+        """(H, W, 3) float64 image, wall seconds, CPU seconds of this process (Mitsuba's
+        threads run in it; our pool's workers are other processes)."""
+        c0, t0 = _self_cpu(), time.perf_counter()
+        img = np.array(self.mi.render(self.scene, spp=spp, seed=seed), dtype=np.float64)
+        return img[..., :3], time.perf_counter() - t0, _self_cpu() - c0
+
+
+def _self_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _pool_cpu(pool: Pool) -> float:
+    """CPU seconds the pool's worker processes have used so far (from /proc)."""
+    procs = getattr(pool._ex, "_processes", None) or {}
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in list(procs):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return total
 
 
 _BIG_CHILD = r"""
@@ -268,6 +332,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", nargs="+", default=["cornell", "door"])
     p.add_argument("--width", type=int)
     p.add_argument("--height", type=int)
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="alternate our pt and Mitsuba this many times (table 3; medians)",
+    )
     p.add_argument("--budgets", type=float, nargs="+", default=[60.0, 240.0])
     p.add_argument("--eq-res", type=int, nargs=2, default=[144, 80], metavar=("W", "H"))
     eq = ["pt", "bdpt", "pssmlt", "mmlt", "mlt", "mitsuba"]
@@ -299,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
              ("mlt", "2. MLT mutations/s (issue 3)",
               lambda: mlt_table(a.scenes, a.workers, a.seconds, res)),
              ("mitsuba", f"3. pt vs Mitsuba 3 llvm_ad_rgb path, {nw_max} workers (issue 2)",
-              lambda: mitsuba_table(a.scenes, nw_max, a.seconds, res)),
+              lambda: mitsuba_table(a.scenes, nw_max, a.seconds, res, a.repeat)),
              ("mesh", "4. 1M-triangle scene (issue 2)", lambda: [big_mesh_table()]),
              ("equal", f"5. equal-time relMSE on door {a.eq_res[0]}x{a.eq_res[1]}, "
                        f"{nw_max} workers (issue 3)",

@@ -233,11 +233,11 @@ def connect_lanes(mat, ld, cam, C, Lp, S, T, X, lay, own, mis, pixel, L, R, coun
 
 
 @kernel
-def drop_blocked(R, n, occluded, pixel, L):
-    """Zero the connections whose shadow ray Embree found blocked (0)."""
+def drop_blocked(R, n, visible, pixel, L):
+    """Zero the connections whose shadow ray Embree found blocked (visible False)."""
     m = pixel.shape[1]
     for r in range(n):
-        if occluded[r] == 0:
+        if not visible[r]:
             i, j = R.slot[r] // m, R.slot[r] % m
             pixel[i, j] = -1
             L[i, j, 0], L[i, j, 1], L[i, j, 2] = 0.0, 0.0, 0.0
@@ -268,8 +268,7 @@ def connect(ctx: SceneContext, cam: Subpaths, lp: Subpaths, S: np.ndarray, T: np
                   c(own, dtype=np.int64), bool(mis), pixel, L, R, counts)  # fmt: skip
     r = int(counts[0])
     if r:
-        occ = ctx.accel.run(R.o32[:r], R.d32[:r], R.tmax[:r], "OCCLUDED")
-        drop_blocked(R, r, np.asarray(occ), pixel, L)
+        drop_blocked(R, r, ctx.accel.unblocked(R.o32[:r], R.d32[:r], R.tmax[:r]), pixel, L)
     return Connections(pixel, L, r)
 
 

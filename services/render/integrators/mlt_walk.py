@@ -162,8 +162,7 @@ def walk(ctx: SceneContext, W: Walks, Y: Paths, U: np.ndarray, refl: np.ndarray)
     walk_start(W, R, count)
     k, j = int(count[0]), 0
     while k:
-        hit = accel.run(R.o32[:k], R.d32[:k], None, "INTERSECT")
-        prim, hu, hv = hit["primID"], hit["u"], hit["v"]  # type: ignore[index]
+        prim, hu, hv = accel.hits(R.o32[:k], R.d32[:k])
         walk_hits(geo, mat, prim, hu, hv, k, j, W, R, Q, Y, U, refl, count)
         k, j = int(count[0]), j + 1
         R, Q = Q, R
@@ -206,6 +205,5 @@ def visible(ctx: SceneContext, P: Paths, a: np.ndarray, b: np.ndarray, active: n
     out = np.zeros(n, bool)
     k = int(count[0])
     if k:
-        occ = ctx.accel.run(o32[:k], d32[:k], tmax[:k], "OCCLUDED")
-        out[idx[:k]] = np.asarray(occ) != 0
+        out[idx[:k]] = ctx.accel.unblocked(o32[:k], d32[:k], tmax[:k])
     return out

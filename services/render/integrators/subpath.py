@@ -272,9 +272,9 @@ def trace(ctx: SceneContext, raster: np.ndarray | None, X: np.ndarray, lay: Layo
     col_cam, col_light = lay.camera + CameraDim.BOUNCES, lay.light + LightDim.BOUNCES
     k = int(counts[0])
     while k:
-        hit = accel.run(P.o32[:k], P.d32[:k], None, "INTERSECT")
-        walk_step(geo, mat, X, nc, col_cam, col_light, limit, hit["primID"], hit["u"],  # type: ignore[index]
-                  hit["v"], P, Q, V, counts)  # type: ignore[index]  # fmt: skip
+        prim, hu, hv = accel.hits(P.o32[:k], P.d32[:k])
+        walk_step(geo, mat, X, nc, col_cam, col_light, limit, prim, hu, hv, P, Q, V,
+                  counts)  # fmt: skip
         k = int(counts[0])
         P, Q = Q, P
     cam = Subpaths._make(a[:nc] for a in V) if nc else None
