@@ -97,7 +97,10 @@ def reference_bins(kind: str, M: int = M, n_samples: int = 1 << 19) -> np.ndarra
     batch = 1 << 15
     for b0 in range(0, n_samples, batch):
         n = min(batch, n_samples - b0)
-        X = rng.random((n, lay.dims))
+        # the camera, light and connection blocks drawn one after the other (as before
+        # the named layout), so the reference keeps its random numbers
+        X = np.hstack([rng.random((n, lay.light)), rng.random((n, lay.connect - lay.light)),
+                       rng.random((n, lay.dims - lay.connect))])  # fmt: skip
         raster = np.column_stack([X[:, 0] * ctx.camera.width, X[:, 1] * ctx.camera.height])
         pix, C, _ = bdpt.contributions(ctx, raster, X, lay, M)
         for j in range(pix.shape[1]):
