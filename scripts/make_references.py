@@ -16,6 +16,7 @@ writes
 scenes share (so both renderers see the same triangles). Usage::
 
     .venv/bin/python scripts/make_references.py              # all scenes
+    .venv/bin/python scripts/make_references.py rough_area   # one scene
     .venv/bin/python scripts/make_references.py specular --passes 32 --spp 1024
 """
 
@@ -30,11 +31,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 REF = ROOT / "tests" / "reference"
-SCENES = ("box_diffuse", "specular", "rough", "glass_mirror")
+SCENES = ("box_diffuse", "specular", "rough", "glass_mirror", "rough_area")
 BLOCK = 8
 # Samples per pixel per pass: 1.5-2.5 minutes per scene on a shared 2-core machine;
-# glass_mirror (a closed box, depth 8, a small lamp's caustic) needs more, about 10.
-DEFAULT_SPP = {"box_diffuse": 1024, "specular": 1024, "rough": 768, "glass_mirror": 2048}
+# glass_mirror (a closed box, depth 8, a small lamp's caustic) needs more, about 10;
+# rough_area (64x48, no environment: issue 17) about 4 minutes, 8.5 CPU-minutes.
+DEFAULT_SPP = {"box_diffuse": 1024, "specular": 1024, "rough": 768, "glass_mirror": 2048,
+               "rough_area": 2048}
 DEFAULT_PASSES = 32
 
 
