@@ -28,6 +28,7 @@ exactly as a farm would (plan, run_unit, merge_films in unit order, assemble).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -220,3 +221,103 @@ def load_reference(name: str, directory: Path = REFERENCE_DIR) -> Reference:
         means = z["pass_means"].astype(np.float64)
         meta = {k: z[k].item() for k in z.files if z[k].ndim == 0}
     return Reference(name, img[..., :3], blocks, means, int(meta.get("block", 8)), meta)
+
+
+# -- our integrators against a reference --------------------------------------------------
+@dataclass
+class MitsubaCheck:
+    """What :func:`check_against_mitsuba` measured (for the assertions and reports)."""
+
+    rel: np.ndarray  # (3,) ours / Mitsuba - 1, image mean per channel
+    rel_se: float  # largest standard error of rel over the channels (both sides' errors)
+    mean: Comparison  # image mean per channel
+    blocks: Comparison  # 8x8 blocks, every channel
+    lum: Comparison  # 8x8 blocks, luminance (for the chi-square)
+
+    def line(self) -> str:
+        b, lum = self.blocks, self.lum
+        return (f"mean rel {np.array2string(self.rel * 100, precision=2)} % "
+                f"(+- {self.rel_se * 100:.2f} %), mean max|z| {self.mean.max_abs_z:.2f}, "
+                f"blocks max|z| {b.max_abs_z:.2f} (limit {b.threshold:.2f}), "
+                f"lum chi2 {lum.chi2:.0f}/{lum.chi2_dof} p {lum.chi2_p:.2g}")  # fmt: skip
+
+
+def our_replicas(name: str, integrator: str, seeds, spp: int = 0,
+                 mlt_kw: dict | None = None) -> np.ndarray:  # fmt: skip
+    """(K, H, W, 3) float64: our renders of tests/reference/<name>.xml, one per seed;
+    the MLT family (``mlt_kw``: mpp, chains, bootstrap) through the whole bootstrap ->
+    chains -> assemble pipeline."""
+    from mltfarm.services.render import kernel
+
+    if mlt_kw is None:
+        return replicas(kernel.load_job_scene(REFERENCE_DIR / f"{name}.xml"), integrator, spp,
+                        seeds)  # fmt: skip
+    import mlt_helpers as mh
+
+    return mh.runs(str(REFERENCE_DIR / f"{name}.xml"), integrator, seeds, **mlt_kw)
+
+
+def check_against_mitsuba(name: str, integrator: str, spp: int, n_seeds: int, seed0: int,
+                          mlt_kw: dict | None = None, alpha: float = 0.01,
+                          mean_tol: float | None = 0.01,
+                          chi2_level: float = 1e-3) -> MitsubaCheck:  # fmt: skip
+    """Our ``integrator`` on reference scene ``name`` over ``n_seeds`` seeds against the
+    checked-in Mitsuba passes, both sides' standard errors measured (the Welch tests of
+    :func:`compare`):
+
+    * the image mean per channel at a Sidak level ``alpha`` over the 3 channels, and
+      within ``mean_tol`` of Mitsuba's (if given: then the runs must resolve it, with a
+      standard error below ``mean_tol / 2`` in every channel, or the test says so and
+      fails);
+    * every 8x8 block and channel at a family-wise level ``alpha`` (Sidak);
+    * the chi-square of the luminance block z-scores: p > ``chi2_level``.
+    """
+    ref = load_reference(name)
+    seeds = range(seed0, seed0 + n_seeds)
+    cpu = time.process_time()
+    reps = our_replicas(name, integrator, seeds, spp, mlt_kw)  # (K, H, W, 3)
+    cpu = time.process_time() - cpu
+    assert reps.shape[1:3] == ref.image.shape[:2]
+    ours_mean = MeanSE.of(reps.mean(axis=(1, 2)))
+    m = compare(ours_mean, ref.mean, alpha)
+    # per channel, as the tolerance applies (the MLT family's colour balance is noisier
+    # than its luminance, which is b)
+    rel_se = float(np.max(np.hypot(ours_mean.se, ref.mean.se) / ref.mean.mean))
+    ours_blocks = block_means(reps, ref.block)
+    blocks = compare(MeanSE.of(ours_blocks), ref.blocks, alpha)
+    lum = compare(MeanSE.of(luminance(ours_blocks)), MeanSE.of(luminance(ref.pass_blocks)),
+                  alpha)  # fmt: skip
+    res = MitsubaCheck(ours_mean.mean / ref.mean.mean - 1, rel_se, m, blocks, lum)
+    budget = f"{spp} spp" if mlt_kw is None else str(mlt_kw)
+    extra = "" if mlt_kw is None else "\n  " + _chain_report(name, integrator, seed0, mlt_kw)
+    print(f"\n{name} {integrator} ({n_seeds} seeds x {budget} vs Mitsuba "
+          f"{ref.meta.get('mitsuba_version')} {ref.meta.get('passes')} x "
+          f"{ref.meta.get('spp_per_pass')} spp)\n"
+          f"  mean ours {ours_mean.mean} +- {ours_mean.se}\n"
+          f"  mean ref  {ref.mean.mean} +- {ref.mean.se}\n"
+          f"  rel. diff {res.rel}, z {m.z}, p {m.p}\n"
+          f"  blocks (all channels): {blocks.summary()}; worst block (row, col, ch) "
+          f"{np.unravel_index(np.argmax(np.abs(blocks.z)), blocks.z.shape)}\n"
+          f"  blocks (luminance):    {lum.summary()}{extra}\n"
+          f"  {res.line()}; our renders {cpu:.1f} CPU-s")  # fmt: skip
+    assert np.all(np.isfinite(reps)), "non-finite pixels in our renders"
+    # the stored mean image is the mean of the stored passes
+    np.testing.assert_allclose(ref.image.mean(axis=(0, 1)), ref.mean.mean, rtol=1e-5)
+    if mean_tol is not None:
+        # a tolerance on the mean only means something if the runs resolve it
+        assert rel_se < mean_tol / 2, f"runs too noisy for a {mean_tol:.0%} test: {res.line()}"
+        assert np.all(np.abs(res.rel) < mean_tol), f"image mean differs by {res.rel}"
+    assert m.min_p > sidak(alpha, 3), f"image mean: z = {m.z}; {res.line()}"
+    assert blocks.min_p > blocks.level, blocks.summary()
+    assert lum.chi2_p > chi2_level, lum.summary()
+    return res
+
+
+def _chain_report(name: str, integrator: str, seed: int, mlt_kw: dict) -> str:
+    """b's own relative standard error and the acceptance rate of one MLT run (cached:
+    the run is one of the replicas)."""
+    import mlt_helpers as mh
+
+    r = mh.render(str(REFERENCE_DIR / f"{name}.xml"), integrator, seed=seed, **mlt_kw)
+    return (f"b = {r.norm.b:.6g} (relative standard error {r.norm.b_se / r.norm.b:.2%} per "
+            f"run), acceptance {r.counts['accepted'] / r.counts['mutations']:.3f}")  # fmt: skip

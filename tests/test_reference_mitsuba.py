@@ -1,9 +1,11 @@
-"""Agreement with Mitsuba 3 (issue 2): our PT and BDPT against checked-in references.
+"""Agreement with Mitsuba 3 (issue 2): our PT against checked-in references, and pointwise
+checks of the conventions against Mitsuba's own plugins.
 
 The references (tests/reference/, made by scripts/make_references.py; see the README
 there) are Mitsuba 3 ``llvm_ad_rgb`` ``path`` renders of the XML scenes in the same
 folder, stored as the mean EXR plus the 8x8-pixel block means of 32 independent passes.
-This test renders the same XML with our integrators over several seeds and checks
+``reference_tools.check_against_mitsuba`` renders the same XML with our integrators
+over several seeds and checks
 
 * the image mean: within 1 % of Mitsuba's and within its statistical error (Welch t
   test per channel, Sidak over the three channels);
@@ -17,8 +19,10 @@ Scenes: ``box_diffuse`` (diffuse, one-sided and two-sided, point light and an ar
 light without a ``<bsdf>``, which Mitsuba makes reflect nothing: issue 19),
 ``specular`` (perfect mirror, glass sphere, smooth gold conductor, spot + area light),
 ``rough`` (GGX gold sphere, Beckmann copper block, GGX mirror panel, constant
-environment + area + point light; 96x64, fov_axis y). The default suite runs a fast
-subset; ``-m slow`` runs the full-strength comparisons. Run with ``-s`` for the numbers.
+environment + area + point light; 96x64, fov_axis y): here our PT only. Every
+integrator on ``box_diffuse``, ``glass_mirror`` and ``rough_area`` is in
+test_reference_integrators.py. The default suite runs a fast subset; ``-m slow`` runs
+the full-strength comparisons. Run with ``-s`` for the numbers.
 """
 
 from __future__ import annotations
@@ -26,107 +30,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from mltfarm.services.render import kernel
-from reference_tools import (
-    REFERENCE_DIR,
-    MeanSE,
-    block_means,
-    compare,
-    load_reference,
-    luminance,
-    replicas,
-    sidak,
-)
-
-ALPHA = 0.01
+from reference_tools import REFERENCE_DIR, check_against_mitsuba
 
 
-def check_against_mitsuba(name: str, integrator: str, spp: int, n_seeds: int, seed0: int,
-                          mlt_kw: dict | None = None) -> None:  # fmt: skip
-    ref = load_reference(name)
-    scene = kernel.load_job_scene(REFERENCE_DIR / f"{name}.xml")
-    assert (scene.height, scene.width) == ref.image.shape[:2]
-    seeds = range(seed0, seed0 + n_seeds)
-    if mlt_kw is None:
-        reps = replicas(scene, integrator, spp, seeds)  # (K, H, W, 3)
-    else:  # the MLT family through the whole bootstrap -> chains -> assemble pipeline
-        import mlt_helpers as mh
-
-        reps = mh.runs(str(REFERENCE_DIR / f"{name}.xml"), integrator, seeds, **mlt_kw)
-        spp = int(mlt_kw["mpp"])
-    b = ref.block
-
-    # image mean
-    ours_mean = MeanSE.of(reps.mean(axis=(1, 2)))
-    m = compare(ours_mean, ref.mean, ALPHA)
-    rel = ours_mean.mean / ref.mean.mean - 1
-    # blocks: all channels for the max |z|, luminance for the chi-square
-    ours_blocks = block_means(reps, b)
-    blocks = compare(MeanSE.of(ours_blocks), ref.blocks, ALPHA)
-    lum = compare(MeanSE.of(luminance(ours_blocks)), MeanSE.of(luminance(ref.pass_blocks)),
-                  ALPHA)  # fmt: skip
-    worst = np.unravel_index(np.argmax(np.abs(blocks.z)), blocks.z.shape)
-    print(
-        f"\n{name} {integrator} ({n_seeds} seeds x {spp} spp vs Mitsuba "
-        f"{ref.meta.get('mitsuba_version')} {ref.meta.get('passes')} x "
-        f"{ref.meta.get('spp_per_pass')} spp)\n"
-        f"  mean ours {ours_mean.mean} +- {ours_mean.se}\n"
-        f"  mean ref  {ref.mean.mean} +- {ref.mean.se}\n"
-        f"  rel. diff {rel}, z {m.z}, p {m.p}\n"
-        f"  blocks (all channels): {blocks.summary()}; worst block (row, col, ch) {worst}\n"
-        f"  blocks (luminance):    {lum.summary()}"
-    )
-    # the stored mean image is the mean of the stored passes
-    np.testing.assert_allclose(ref.image.mean(axis=(0, 1)), ref.mean.mean, rtol=1e-5)
-    assert np.all(np.abs(rel) < 0.01), f"image mean differs by {rel}"
-    assert m.min_p > sidak(ALPHA, 3), f"image mean: z = {m.z}"
-    assert blocks.min_p > blocks.level, blocks.summary()
-    assert lum.chi2_p > 1e-3, lum.summary()
-
-
-# The default suite: a fast subset (our render part ~10 s each on a shared 2-core box).
-@pytest.mark.parametrize(
-    "name,integrator,spp,seeds",
-    [("box_diffuse", "pt", 8, 16), ("specular", "pt", 8, 12), ("rough", "pt", 8, 12),
-     ("box_diffuse", "bdpt", 2, 12)],
-)  # fmt: skip
+# pt on the two scenes that only a path tracer can be compared on (the bidirectional
+# integrators refuse `rough`'s constant environment; `specular`'s spot light lights the
+# floor through the glass sphere, a caustic no path tracer can find, so Mitsuba's
+# reference lacks it: measured mmlt +4.5 % brighter than Mitsuba, block z up to 15).
+# Every integrator on box_diffuse, glass_mirror and rough_area: test_reference_integrators.
+@pytest.mark.parametrize("name,integrator,spp,seeds",
+                         [("specular", "pt", 8, 12), ("rough", "pt", 8, 12)])  # fmt: skip
 def test_matches_mitsuba(name, integrator, spp, seeds):
     check_against_mitsuba(name, integrator, spp, seeds, seed0=100)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "name,integrator,spp,seeds",
-    [
-        ("box_diffuse", "pt", 24, 64),
-        ("specular", "pt", 24, 64),
-        ("rough", "pt", 24, 64),
-        ("box_diffuse", "bdpt", 4, 48),
-    ],
-)
+@pytest.mark.parametrize("name,integrator,spp,seeds",
+                         [("specular", "pt", 24, 64), ("rough", "pt", 24, 64)])  # fmt: skip
 def test_matches_mitsuba_full(name, integrator, spp, seeds):
     check_against_mitsuba(name, integrator, spp, seeds, seed0=1000)
-
-
-# The MLT family on box_diffuse (issue 3 and 5); the printed "spp" is the mutations per
-# pixel. Not on `rough` (a constant environment light, which the bidirectional
-# integrators do not support yet) nor on `specular`: its spot light lights the floor
-# through the glass sphere, a caustic no path tracer can find (a delta light seen
-# through glass), so Mitsuba's reference lacks it (measured: mmlt +4.5 % brighter than
-# Mitsuba, block z up to 15).
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "name,integrator,mpp,seeds",
-    [
-        ("box_diffuse", "mmlt", 32, 12),
-        ("box_diffuse", "pssmlt", 16, 8),
-        # mlt: -2.7 % red, +3.2 % blue (luminance blocks z = 41) until measure() gave
-        # point-to-point paths (the point light seen by the pinhole) f = 0.
-        ("box_diffuse", "mlt", 16, 12),
-    ],
-)
-def test_mlt_family_matches_mitsuba(name, integrator, mpp, seeds):
-    kw = dict(mpp=mpp, chains=1024 if integrator == "mmlt" else 512, bootstrap=100_000)
-    check_against_mitsuba(name, integrator, 0, seeds, seed0=2000, mlt_kw=kw)
 
 
 # -- pointwise semantics against Mitsuba's own plugins (scalar_rgb; skipped without it) --
@@ -137,9 +59,9 @@ def test_mlt_family_matches_mitsuba(name, integrator, mpp, seeds):
 
 @pytest.fixture(scope="module")
 def mi():  # type: ignore[no-untyped-def]
-    mitsuba = pytest.importorskip("mitsuba")
-    mitsuba.set_variant("scalar_rgb")
-    return mitsuba
+    from mitsuba_audit import import_mitsuba  # skips without Mitsuba, except under CI=true
+
+    return import_mitsuba()
 
 
 def _context(name: str):
@@ -150,7 +72,7 @@ def _context(name: str):
 
 
 @pytest.mark.mitsuba
-@pytest.mark.parametrize("name", ["box_diffuse", "specular", "rough"])
+@pytest.mark.parametrize("name", ["box_diffuse", "specular", "rough", "rough_area"])
 def test_camera_rays_match_mitsuba(mi, name):  # type: ignore[no-untyped-def]
     scene, ctx = _context(name)
     sensor = mi.load_file(str(REFERENCE_DIR / f"{name}.xml")).sensors()[0]
@@ -230,7 +152,7 @@ def shape_triangles(scene, name: str) -> np.ndarray:
 
 
 @pytest.mark.mitsuba
-@pytest.mark.parametrize("name", ["specular", "rough"])
+@pytest.mark.parametrize("name", ["specular", "rough", "rough_area"])
 def test_delta_light_values_match_mitsuba(mi, name):  # type: ignore[no-untyped-def]
     """Radiance arriving from the spot / point light at random points, incl. the spot's
     beam edge and cutoff: our intensity(-wi) / r^2 vs Mitsuba's sample_direction."""
