@@ -35,9 +35,14 @@ SCENES = ("box_diffuse", "specular", "rough", "glass_mirror", "rough_area")
 BLOCK = 8
 # Samples per pixel per pass: 1.5-2.5 minutes per scene on a shared 2-core machine;
 # glass_mirror (a closed box, depth 8, a small lamp's caustic) needs more, about 10;
-# rough_area (64x48, no environment: issue 17) about 4 minutes, 8.5 CPU-minutes.
-DEFAULT_SPP = {"box_diffuse": 1024, "specular": 1024, "rough": 768, "glass_mirror": 2048,
-               "rough_area": 2048}
+# rough_area (64x48, no environment: issue 17) about 2 minutes.
+DEFAULT_SPP = {
+    "box_diffuse": 1024,
+    "specular": 1024,
+    "rough": 768,
+    "glass_mirror": 2048,
+    "rough_area": 2048,
+}
 DEFAULT_PASSES = 32
 
 

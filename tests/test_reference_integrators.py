@@ -18,12 +18,15 @@ table has 15 cases: at 0.01 a correct renderer would fail some CI run one time i
 
 ``TABLE`` holds every case's budget, one row per case: ``ci`` (CI runs it; cheap rows
 also run in the default suite) and ``long`` (``slow``: more seeds and samples, with the
-image mean within 1 % of Mitsuba's, which needs runs that resolve 1 %). Retune the
-budgets there when the integrators get faster; ``CI_SECONDS`` records what each CI row
-cost when it was set, so that the sum stays near 10 minutes. The MLT family's image
-mean is b's (every mutation splats luminance weight 1) and b is its noisiest number:
-about 2 % relative standard error per run at 100k bootstrap samples for mlt and mmlt,
-so their CI rows test the mean at Sidak level only, not within 1 %.
+image mean within 1 % of Mitsuba's in every channel, which needs runs that resolve
+1 %). Retune the budgets there when the integrators get faster; each row's comment
+says what its ci budget cost when it was set, so that the sum stays near 10 minutes.
+The MLT family's image mean is b's (every mutation splats luminance weight 1), and b
+is its noisiest number, with heavy tails where caustics carry the light: per run at
+100k bootstrap samples, 0.3 % (box_diffuse) but about 2.4 % (glass_mirror) for mlt
+and mmlt, which share their bootstrap; pssmlt's is 2-3x smaller at a 3x higher cost.
+So the ci rows of the MLT family (and of bdpt) test the mean by its z only, and only
+the long rows also within 1 %.
 
 This table replaced test_mlt_glass.py's cases (issue 16) and test_reference_mitsuba's
 box_diffuse pt/bdpt and MLT-family cases; test_reference_mitsuba keeps the other
@@ -90,25 +93,35 @@ def mc(seeds: int, mpp: int, chains: int, bootstrap: int, tol: float | None = No
     return Budget(seeds, mpp=mpp, chains=chains, bootstrap=bootstrap, mean_tol=tol)
 
 
-# CPU-s: what the ci budget's renders cost on 2020s x86 cores (one pytest process,
-# 2026-12-21: bdpt and the chains in numba lane kernels, the bootstraps not yet).
+# The comment of each row: CPU-s of its ci renders, measured 2026-12-21 in one pytest
+# process (bdpt and the chains in numba lane kernels, the bootstraps not yet); 409 CPU-s
+# in all, 17 min wall on the 2-core machine shared at load 7-9.
 # fmt: off
-TABLE = [  # scene, integrator, ci budget, long (slow) budget             # ci CPU-s
-    Case("box_diffuse", "pt", pt(16, 8, 0.01), pt(64, 32, 0.01), True),     # 1
-    Case("glass_mirror", "pt", pt(16, 32, 0.01), pt(64, 64, 0.01), True),   # 5
-    Case("rough_area", "pt", pt(16, 16, 0.01), pt(64, 32, 0.01), True),     # 2
-    Case("box_diffuse", "bdpt", pt(12, 2), pt(48, 4, 0.01)),                # 8
-    Case("glass_mirror", "bdpt", pt(12, 2), pt(48, 4, 0.01)),               # 24
-    Case("rough_area", "bdpt", pt(12, 4), pt(32, 4, 0.01)),                 # 6
-    Case("box_diffuse", "pssmlt", mc(8, 8, 512, 20_000), mc(12, 16, 512, 100_000, 0.01)),
-    Case("glass_mirror", "pssmlt", mc(8, 4, 512, 30_000), mc(12, 16, 512, 100_000, 0.01)),
-    Case("rough_area", "pssmlt", mc(8, 8, 512, 30_000), mc(12, 16, 512, 100_000, 0.01)),
-    Case("box_diffuse", "mmlt", mc(12, 16, 1024, 50_000), mc(12, 32, 1024, 200_000, 0.01)),
-    Case("glass_mirror", "mmlt", mc(16, 8, 1024, 100_000), mc(16, 32, 1024, 400_000, 0.01)),
-    Case("rough_area", "mmlt", mc(16, 8, 1024, 100_000), mc(16, 32, 1024, 400_000, 0.01)),
-    Case("box_diffuse", "mlt", mc(12, 16, 512, 50_000), mc(12, 32, 512, 200_000, 0.01)),
-    Case("glass_mirror", "mlt", mc(16, 8, 512, 100_000), mc(16, 32, 512, 400_000, 0.01)),
-    Case("rough_area", "mlt", mc(16, 8, 512, 100_000), mc(16, 32, 512, 400_000, 0.01)),
+TABLE = [  # scene, integrator, ci budget, long (slow) budget, default suite
+    Case("box_diffuse", "pt", pt(16, 8, 0.01), pt(64, 32, 0.01), True),      # 1
+    Case("glass_mirror", "pt", pt(16, 32, 0.01), pt(64, 64, 0.01), True),    # 6
+    Case("rough_area", "pt", pt(16, 16, 0.01), pt(64, 32, 0.01), True),      # 1.4
+    Case("box_diffuse", "bdpt", pt(12, 2), pt(48, 4, 0.01)),                 # 10
+    Case("glass_mirror", "bdpt", pt(12, 2), pt(48, 4, 0.01)),                # 12
+    Case("rough_area", "bdpt", pt(12, 4), pt(32, 4, 0.01)),                  # 7
+    Case("box_diffuse", "pssmlt", mc(8, 8, 512, 20_000),
+         mc(12, 16, 512, 100_000, 0.01)),                                    # 42
+    Case("glass_mirror", "pssmlt", mc(8, 4, 512, 30_000),
+         mc(12, 16, 512, 100_000, 0.01)),                                    # 53
+    Case("rough_area", "pssmlt", mc(8, 8, 512, 30_000),
+         mc(12, 16, 512, 100_000, 0.01)),                                    # 27
+    Case("box_diffuse", "mmlt", mc(12, 16, 1024, 50_000),
+         mc(12, 32, 1024, 200_000, 0.01)),                                   # 13
+    Case("glass_mirror", "mmlt", mc(16, 8, 1024, 100_000),
+         mc(16, 32, 1024, 400_000, 0.01)),                                   # 55
+    Case("rough_area", "mmlt", mc(16, 8, 1024, 100_000),
+         mc(16, 32, 1024, 400_000, 0.01)),                                   # 29
+    Case("box_diffuse", "mlt", mc(12, 16, 512, 50_000),
+         mc(12, 32, 512, 200_000, 0.01)),                                    # 39
+    Case("glass_mirror", "mlt", mc(16, 8, 512, 100_000),
+         mc(16, 32, 512, 400_000, 0.01)),                                    # 81
+    Case("rough_area", "mlt", mc(16, 8, 512, 100_000),
+         mc(16, 32, 512, 400_000, 0.01)),                                    # 33
 ]
 # fmt: on
 SEED0 = {"ci": 5000, "long": 6000}  # the two budgets use disjoint seeds
