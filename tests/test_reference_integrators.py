@@ -159,17 +159,22 @@ def test_integrator_matches_mitsuba_long(case: Case) -> None:
 
 
 # -- the references are what Mitsuba renders of the checked-in XML -------------------------
-def llvm_mitsuba():  # type: ignore[no-untyped-def]
+@pytest.fixture
+def mi_llvm():  # type: ignore[no-untyped-def]
     """Mitsuba with the references' variant, llvm_ad_rgb (libLLVM); without Mitsuba or
-    libLLVM the test skips, except under CI=true, where it fails."""
+    libLLVM the test skips, except under CI=true, where it fails. The variant is global:
+    the previous one is restored (the pointwise tests use scalar_rgb)."""
     ci = os.environ.get("CI") == "true"
     mi = __import__("mitsuba") if ci else pytest.importorskip("mitsuba")
+    previous = mi.variant()
     try:
         mi.set_variant("llvm_ad_rgb")
         float(np.array(mi.Float(1.0) + 1.0)[0])  # runs a kernel: libLLVM is there
     except Exception as e:  # noqa: BLE001 - whatever drjit raises without libLLVM
         (pytest.fail if ci else pytest.skip)(f"Mitsuba's llvm_ad_rgb does not run: {e}")
-    return mi
+    yield mi
+    if previous:
+        mi.set_variant(previous)
 
 
 FRESH_PASSES, FRESH_SPP = 8, 64
@@ -177,12 +182,12 @@ FRESH_PASSES, FRESH_SPP = 8, 64
 
 @pytest.mark.mitsuba
 @pytest.mark.parametrize("name", SCENES)
-def test_reference_is_current(name: str) -> None:
+def test_reference_is_current(mi_llvm, name: str) -> None:  # type: ignore[no-untyped-def]
     """Fresh Mitsuba passes of tests/reference/<name>.xml (seeds beyond the stored
     ones) agree with the stored passes: image mean and blocks at a family-wise 1e-3.
     Catches a scene edited without rerunning scripts/make_references.py, and a Mitsuba
     upgrade that changes the images."""
-    mi = llvm_mitsuba()
+    mi = mi_llvm
     ref = load_reference(name)
     scene = mi.load_file(str(REFERENCE_DIR / f"{name}.xml"), spp=FRESH_SPP)
     seeds = range(10_000, 10_000 + FRESH_PASSES)
