@@ -26,9 +26,9 @@ from functools import cache
 import numpy as np
 import pytest
 from mltfarm.services.render import kernel
+from mltfarm.services.render.frame import unit
 from mltfarm.services.render.integrators import connect as cn
 from mltfarm.services.render.integrators.layout import Layout
-from mltfarm.services.render.frame import unit
 from mltfarm.services.render.integrators.mlt_path import LUMINANCE, Paths, dot, measure
 from mltfarm.services.render.integrators.subpath import (
     camera_dims,
