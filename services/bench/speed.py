@@ -5,7 +5,7 @@ Tables (markdown on stdout, and ``--out DIR/speed.md`` + ``speed.json``):
 1. pt on cornell and door, 1 and 2 workers: path vertices/s, samples/s, rays/s and the
    share of worker time inside embreex (counts['embree_seconds'] / counts['seconds']);
    1b. the same for bdpt on door and a Mitsuba XML scene with glass (``--bdpt-scenes``).
-2. pssmlt and mmlt on cornell and door, 1 and 2 workers: mutations/s (chain phase only,
+2. pssmlt, mmlt and mlt on cornell and door, 1 and 2 workers: mutations/s (chain phase only,
    bootstrap excluded), acceptance, Embree share.
 3. samples/s of our pt against Mitsuba 3's llvm_ad_rgb ``path`` on the same exported XML
    scene, same resolution and max_depth, same machine, alternated ``--repeat`` times in
@@ -76,7 +76,7 @@ def mlt_table(
     rows = []
     for name in scenes:
         scene = _scene(name)
-        for integ in ("pssmlt", "mmlt"):
+        for integ in ("pssmlt", "mmlt", "mlt"):
             for nw in workers:
                 s = kernel.RenderSettings(integrator=integ, seed=1, width=res[0] if res else None,
                                           height=res[1] if res else None)  # fmt: skip
