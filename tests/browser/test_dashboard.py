@@ -20,10 +20,11 @@ from .farm import TOKEN
 
 pytestmark = pytest.mark.browser
 POLL = "?poll=500"  # the page's default is a calm 2 s; the tests watch closer
-# 8 units of 1024 chains, ~20 mutations per chain: a quarter of a minute on a busy machine
-# 16 units of chains, so that the preview (merged at most every 0.5 s) changes several
-# times while the page watches; at 8 units and 16 mpp the kernels finished it in two.
-SMALL = {"integrator": "mmlt", "width": 128, "height": 96, "mpp": 64, "chains": 16384,
+# 16 units of 1024 chains, 384 mutations per chain, so that the preview (merged at most
+# every 0.5 s) changes several times while the page watches: the numpy chains took ~15 s
+# for 64 mpp; the lane kernels finished that before the first preview (CI: "the preview
+# changed 0 times"); 256 mpp took them 7 s on 2 quiet cores, 512 about 15 s.
+SMALL = {"integrator": "mmlt", "width": 128, "height": 96, "mpp": 512, "chains": 16384,
          "bootstrap": 20000}  # fmt: skip
 XSS = "<img src=x onerror=window.__xss=1>"
 
