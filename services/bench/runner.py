@@ -7,10 +7,6 @@ the image is the same as the farm's for the same settings.
 
 The wall time of a render counts from the first bootstrap task to the assembled image;
 :func:`fit_to_time`'s probe is not part of it (it is reported as ``probe_seconds``).
-The work is fitted to the budget (so that it is proportional to the budget whatever
-the machine's load); the budget's deadline, counted from the first task, is a guard:
-a unit still running then stops and reports what it did (a wrong probe once made a
-12 s pssmlt budget take 23.5 s).
 """
 
 from __future__ import annotations
@@ -108,8 +104,6 @@ def render(pool: Pool, scene: Any, s: kernel.RenderSettings) -> Render:
     sd = s.to_dict()
     pl = kernel.plan(scene, s)
     t0 = time.perf_counter()
-    now = time.time()
-    guard = kernel.Budget(now, now + s.time_budget) if s.time_budget else None
     norm = None
     if pl.bootstrap_ranges:
         parts = pool.map(_boot_task, [(scene, sd, a, b) for a, b in pl.bootstrap_ranges])
@@ -119,7 +113,7 @@ def render(pool: Pool, scene: Any, s: kernel.RenderSettings) -> Render:
     t_boot = time.perf_counter() - t0
     nb = norm.to_bytes() if norm is not None else None
     order = pl.order or range(pl.n_units)
-    done = dict(zip(order, pool.map(_unit_task, [(scene, sd, u, nb, guard) for u in order]),
+    done = dict(zip(order, pool.map(_unit_task, [(scene, sd, u, nb) for u in order]),
                     strict=True))  # fmt: skip
     total = kernel.merge_films([kernel.UnitResult.from_bytes(done[u]) for u in range(pl.n_units)])
     img, meta = kernel.assemble(scene, s, total, norm, pl.n_units)
