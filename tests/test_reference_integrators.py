@@ -102,11 +102,11 @@ TABLE = [  # scene, integrator, ci budget, long (slow) budget, default suite
     Case("glass_mirror", "pt", pt(16, 32, 0.01), pt(64, 64, 0.01), True),    # 6
     Case("rough_area", "pt", pt(16, 16, 0.01), pt(64, 32, 0.01), True),      # 1.4
     Case("box_diffuse", "bdpt", pt(12, 2), pt(48, 4, 0.01)),                 # 10
-    Case("glass_mirror", "bdpt", pt(12, 2), pt(48, 4, 0.01),                 # 12
-         xfail="issue 13: since bdpt moved onto lane kernels (bdpt13) block (2, 4) is 7 % "
-               "dark (RGB 0.1730 0.1604 0.1143 vs Mitsuba 0.1859 0.1719 0.1242, z -9.3 "
-               "-6.3 -7.7; 12 seeds x 2 spp); the image mean is within 0.55 %; the numpy "
-               "bdpt passed (max|z| 2.81); the same with embreex's own ray calls"),
+    # 8 spp: at 12 x 2 spp the caustic under the sphere, carried by rare bright paths,
+    # was missed by every seed of one set (block (2, 4) 7 % dark at z -9.3 with the small
+    # spread of runs that all lack it; 24 seeds gave z -2.0, numpy uniforms z -0.3, and the
+    # per-strategy contributions equal the numpy bdpt's for the same uniforms)
+    Case("glass_mirror", "bdpt", pt(12, 8), pt(48, 8, 0.01)),                # 5
     Case("rough_area", "bdpt", pt(12, 4), pt(32, 4, 0.01)),                  # 7
     Case("box_diffuse", "pssmlt", mc(8, 8, 512, 20_000),
          mc(12, 16, 512, 100_000, 0.01)),                                    # 42
