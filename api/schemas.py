@@ -17,7 +17,7 @@ from mltfarm.services.jobs import (
 from pydantic import BaseModel, ConfigDict, Field
 
 JobStateName = Literal[
-    "queued", "bootstrapping", "rendering", "merging", "done", "failed", "canceled"
+    "queued", "piloting", "bootstrapping", "rendering", "merging", "done", "failed", "canceled"
 ]
 
 
@@ -144,6 +144,11 @@ class JobPublic(BaseModel):
     merge: MergeCounts | None = Field(None, description="the merger's own counts, once done")
     stats: JobStats
     counts: dict[str, float] = Field(description="sums of the kernel's unit counts")
+    auto: dict[str, Any] | None = Field(
+        None,
+        description="integrator auto, once its pilot is done: the chosen integrator, each "
+        "candidate's estimated relMSE and efficiency, and what was pruned or excluded, why",
+    )
 
     @classmethod
     def from_job(cls, j: Job, now: float | None = None) -> JobPublic:
@@ -177,6 +182,7 @@ class JobPublic(BaseModel):
             else None,
             stats=JobStats.from_job(j, now),
             counts={k: v for k, v in j.counts.items() if math.isfinite(v)},
+            auto=(j.settings.get("options") or {}).get("auto"),
         )
 
 
@@ -189,7 +195,7 @@ class TaskPublic(BaseModel):
     """One task of a job: a bootstrap range (b), the normalization (n) or a render unit (u)."""
 
     id: str = Field(description="b<i>, n0 or u<i>")
-    kind: Literal["bootstrap", "normalize", "unit"]
+    kind: Literal["pilot", "choose", "bootstrap", "normalize", "unit"]
     index: int
     state: str = Field(
         description="waiting (not enqueued yet), queued, running, done, failed or dropped"

@@ -38,10 +38,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _render_flags(p: argparse.ArgumentParser) -> None:
-    from mltfarm.services.jobs import INTEGRATORS
+    from mltfarm.services.jobs import AUTO, INTEGRATORS
 
     g = p.add_argument_group("render settings")
-    g.add_argument("--integrator", choices=INTEGRATORS)
+    g.add_argument("--integrator", choices=(AUTO, *INTEGRATORS),
+                   help="auto: a short pilot picks the estimator the scene needs")  # fmt: skip
     g.add_argument("--spp", type=int, help="samples per pixel (pt, bdpt)")
     g.add_argument("--mpp", type=float, help="mutations per pixel (MLT)")
     g.add_argument("--chains", type=int, help="MLT chains")

@@ -167,7 +167,21 @@ def summary_line(r: LocalResult) -> str:
     rays = f"{c.get('rays', 0) / wall / 1e6:.3g} M rays/s"
     secs = c.get("seconds", 0.0)
     embree = f"{100 * c.get('embree_seconds', 0.0) / secs:.0f}% in Embree" if secs > 0 else "n/a"
-    return f"{r.wall_seconds:.1f} s, {work}, {rays}, {embree} -> {r.exr}"
+    line = f"{r.wall_seconds:.1f} s, {work}, {rays}, {embree} -> {r.exr}"
+    auto = (r.job.settings.get("options") or {}).get("auto")
+    return f"{describe_auto(auto)}\n{line}" if auto else line
 
 
-__all__ = ["render_local", "prepare", "summary_line", "LocalResult", "scene_label", "Any"]
+def describe_auto(auto: dict[str, Any]) -> str:
+    """What auto chose and why, in a few lines (the CLI summary)."""
+    cands = auto.get("candidates") or {}
+    ranked = sorted(cands.items(), key=lambda kv: kv[1]["rel_mse"])
+    est = ", ".join(f"{n} {c['rel_mse']:.3g}" for n, c in ranked)
+    lines = [f"auto chose {auto.get('chosen')} (estimated relMSE at this budget: {est})"]
+    for what, why in {**(auto.get("pruned") or {}), **(auto.get("excluded") or {})}.items():
+        lines.append(f"  not {what}: {why}")
+    return "\n".join(lines)
+
+
+__all__ = ["render_local", "prepare", "summary_line", "describe_auto", "LocalResult",
+           "scene_label", "Any"]  # fmt: skip

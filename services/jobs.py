@@ -1,9 +1,11 @@
 """The job model, its state machine, render parameters with their limits, and progress.
 
 A job moves ``queued -> bootstrapping -> rendering -> merging -> done`` (pt/bdpt skip
-bootstrapping); any non-terminal state can go to ``failed`` or ``canceled``. Tasks are
-``b<i>`` (bootstrap range i), ``n0`` (normalization: b and chain starts from all ranges)
-and ``u<i>`` (render unit i, a batch of chains or samples).
+bootstrapping; ``auto`` starts with ``piloting``); any non-terminal state can go to
+``failed`` or ``canceled``. Tasks are ``p<i>`` (auto's pilot piece i), ``c0`` (auto's
+choice: the job continues as the chosen integrator's), ``b<i>`` (bootstrap range i),
+``n0`` (normalization: b and chain starts from all ranges) and ``u<i>`` (render unit i, a
+batch of chains or samples).
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ DEFAULT_PRIORITY = 5
 IntegratorName = Literal["pt", "bdpt", "pssmlt", "mmlt", "mlt"]
 INTEGRATORS: tuple[str, ...] = get_args(IntegratorName)
 MLT_INTEGRATORS = ("pssmlt", "mmlt", "mlt")
+AUTO = "auto"  # the farm picks the integrator by a pilot (services.render.pilot)
+IntegratorChoice = Literal["auto", "pt", "bdpt", "pssmlt", "mmlt", "mlt"]
 
 
 MutationName = Literal["bidir", "lens", "caustic", "multichain", "lens_subpath"]
@@ -35,6 +39,7 @@ MutationName = Literal["bidir", "lens", "caustic", "multichain", "lens_subpath"]
 
 class JobState(StrEnum):
     QUEUED = "queued"
+    PILOTING = "piloting"
     BOOTSTRAPPING = "bootstrapping"
     RENDERING = "rendering"
     MERGING = "merging"
@@ -46,7 +51,8 @@ class JobState(StrEnum):
 TERMINAL = frozenset({JobState.DONE, JobState.FAILED, JobState.CANCELED})
 ACTIVE = frozenset(JobState) - TERMINAL
 TRANSITIONS: dict[JobState, frozenset[JobState]] = {
-    JobState.QUEUED: frozenset({JobState.BOOTSTRAPPING, JobState.RENDERING}),
+    JobState.QUEUED: frozenset({JobState.PILOTING, JobState.BOOTSTRAPPING, JobState.RENDERING}),
+    JobState.PILOTING: frozenset({JobState.BOOTSTRAPPING, JobState.RENDERING}),
     JobState.BOOTSTRAPPING: frozenset({JobState.RENDERING}),
     JobState.RENDERING: frozenset({JobState.MERGING}),
     JobState.MERGING: frozenset({JobState.DONE, JobState.RENDERING}),
@@ -123,7 +129,11 @@ class RenderParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    integrator: IntegratorName = "pt"
+    integrator: IntegratorChoice = Field(
+        "auto",
+        description="auto: a pilot picks the integrator (spp then sizes the job: what "
+        "that many pt samples per pixel cost)",
+    )
     spp: int = Field(16, ge=1, le=1 << 24, description="pt/bdpt samples per pixel")
     mpp: float = Field(16.0, gt=0, le=1e7, description="MLT mutations per pixel")
     chains: int | None = Field(
@@ -188,6 +198,9 @@ class Job:
     settings: dict[str, Any] = field(default_factory=dict)
     scene_hash: str = ""
     scene_name: str = ""
+    n_pilot: int = 0  # auto: pilot pieces p0..; then choice holds c0's result
+    pilot_done: int = 0
+    choice: str = ""
     n_bootstrap: int = 0
     bootstrap_ranges: list[list[int]] = field(default_factory=list)
     n_units: int = 0
@@ -222,6 +235,8 @@ class Job:
     _JSON = ("settings", "bootstrap_ranges")
     _INT = (
         "priority",
+        "n_pilot",
+        "pilot_done",
         "n_bootstrap",
         "n_units",
         "bootstrap_done",
@@ -260,17 +275,20 @@ class Job:
         for k, v in f.items():
             if k.startswith("c:"):
                 kw["counts"][k[2:]] = float(v)
-            elif k not in names:
-                continue
-            elif k in cls._JSON:
-                kw[k] = json.loads(v)
-            elif k in cls._INT:
-                kw[k] = int(float(v))
-            elif k in cls._FLOAT or k in cls._OPT_FLOAT:
-                kw[k] = float(v) if v not in ("", "None") else None
-            else:
-                kw[k] = v
+            elif k in names:
+                kw[k] = cls.parse_field(k, v)
         return cls(**kw)
+
+    @classmethod
+    def parse_field(cls, k: str, v: str) -> Any:
+        """A field's value from its stored string (:meth:`to_fields`' inverse)."""
+        if k in cls._JSON:
+            return json.loads(v)
+        if k in cls._INT:
+            return int(float(v))
+        if k in cls._FLOAT or k in cls._OPT_FLOAT:
+            return float(v) if v not in ("", "None") else None
+        return v
 
     @property
     def is_mlt(self) -> bool:
@@ -283,8 +301,10 @@ class Job:
     def progress(self, now: float | None = None) -> dict[str, Any]:
         """Tasks and mutations (or samples) done out of total, and an ETA in seconds."""
         now = time.time() if now is None else now
-        n_tasks = self.n_bootstrap + (1 if self.is_mlt else 0) + self.n_units
-        done = self.bootstrap_done + (1 if self.norm else 0) + self.units_done
+        n_tasks = (self.n_pilot + (1 if self.n_pilot else 0) + self.n_bootstrap
+                   + (1 if self.is_mlt else 0) + self.n_units)  # fmt: skip
+        done = (self.pilot_done + (1 if self.choice else 0) + self.bootstrap_done
+                + (1 if self.norm else 0) + self.units_done)  # fmt: skip
         w, h = self.width, self.height
         s = self.settings
         if s.get("integrator") in MLT_INTEGRATORS:
@@ -317,27 +337,36 @@ def make_job(scene, s, plan, params: RenderParams, priority: int, name: str) -> 
     """A fresh job plus its plan record from a compiled scene, kernel settings and plan."""
     if not 0 <= priority < PRIORITIES:
         raise LimitError(f"priority must be in 0..{PRIORITIES - 1}")
-    ranges = [[int(a), int(b)] for a, b in plan.bootstrap_ranges]
-    costs = [float(c) for c in plan.unit_cost] or [1.0] * int(plan.n_units)
     w = int(s.width or scene.width)
     h = int(s.height or scene.height)
     job = Job(
         id=new_job_id(),
         priority=priority,
-        settings=s.to_dict(),
         scene_hash=scene.content_hash,
         scene_name=name,
-        n_bootstrap=len(ranges),
-        bootstrap_ranges=ranges,
-        n_units=int(plan.n_units),
-        cost_total=float(sum(costs)),
+        n_pilot=int(getattr(plan, "pilot", 0) or 0),
         created_at=time.time(),
         width=w,
         height=h,
     )
+    fields, rec = plan_fields(s, plan)
+    for k, v in fields.items():
+        setattr(job, k, Job.parse_field(k, v))
+    return job, rec
+
+
+def plan_fields(s, plan) -> tuple[dict[str, str], dict[str, Any]]:
+    """The job fields (as stored) and the plan record that kernel settings and a plan
+    give: at creation, and when auto's choice (``c0``) rebases a job onto the chosen
+    integrator's settings and plan."""
+    ranges = [[int(a), int(b)] for a, b in plan.bootstrap_ranges]
+    costs = [float(c) for c in plan.unit_cost] or [1.0] * int(plan.n_units)
+    fields = {"settings": json.dumps(s.to_dict()), "n_bootstrap": str(len(ranges)),
+              "bootstrap_ranges": json.dumps(ranges), "n_units": str(int(plan.n_units)),
+              "cost_total": repr(float(sum(costs)))}  # fmt: skip
     rec: dict[str, Any] = {"bootstrap_ranges": ranges, "n_units": int(plan.n_units),
                            "unit_cost": costs}  # fmt: skip
     order = getattr(plan, "order", None)
     if order is not None:
         rec["order"] = [int(i) for i in order]
-    return job, rec
+    return fields, rec

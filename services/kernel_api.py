@@ -20,10 +20,16 @@ class Kernel(Protocol):
     Normalization: Any  # .b, and whatever the kernel's units need
     UnitResult: Any  # .film (float64 sums), .counts
     Budget: Any  # Budget(start, deadline): unix seconds; a unit stops at the deadline
+    PilotPart: Any  # one piece of an auto job's pilot
 
     def load_job_scene(self, source: str | Path) -> Any: ...
 
     def plan(self, scene: Any, s: Any) -> Any: ...
+
+    # auto: the plan has .pilot pieces; choose(parts) gives (chosen settings, their plan)
+    def run_pilot(self, scene: Any, s: Any, piece: int) -> Any: ...
+
+    def choose(self, scene: Any, s: Any, parts: list[Any]) -> tuple[Any, Any]: ...
 
     def run_bootstrap(self, scene: Any, s: Any, start: int, stop: int) -> Any: ...
 
@@ -43,6 +49,7 @@ class Kernel(Protocol):
 # The names above, for the runtime check of a kernel module (tests/test_layers.py).
 KERNEL_NAMES = (
     "RenderSettings", "Plan", "BootstrapPart", "Normalization", "UnitResult", "Budget",
-    "load_job_scene", "plan", "run_bootstrap", "finish_bootstrap", "run_unit",
+    "PilotPart", "load_job_scene", "plan", "run_pilot", "choose", "run_bootstrap",
+    "finish_bootstrap", "run_unit",
     "for_time_budget", "merge_films", "assemble",
 )  # fmt: skip

@@ -3,7 +3,11 @@
 ``reconcile(job)`` is idempotent and looks only at the state store, so the scheduler can be
 restarted (or run twice) at any time:
 
-* ``queued``: enqueue the bootstrap ranges (MLT) or the units (pt/bdpt); start the clock.
+* ``queued``: enqueue the pilot pieces (auto), the bootstrap ranges (MLT) or the units
+  (pt/bdpt); start the clock.
+* ``piloting`` (auto): once every piece is done, enqueue the choice ``c0``. Its worker
+  rebases the job onto the chosen integrator's settings and plan (stored with the job, so
+  a restart never decides again); then go on as from ``queued``.
 * ``bootstrapping``: once every range is done, enqueue the normalization task ``n0`` (a
   worker runs ``finish_bootstrap``: b and the chain start states); once it is done, enqueue
   the units, each a batch of chains x mutations sized by the kernel's plan.
@@ -46,12 +50,19 @@ class Scheduler:
             fields = {"started_at": now}
             if budget and not job.deadline:  # the local farm sets its own, from its start
                 fields["deadline"] = now + float(budget) - self.settings.finish_margin(budget)
-            if job.n_bootstrap:
-                b.enqueue(job_id, "b", list(range(job.n_bootstrap)), [1.0] * job.n_bootstrap)
-                b.transition(job_id, (JobState.QUEUED,), JobState.BOOTSTRAPPING, fields)
+            if job.n_pilot and not job.choice:
+                b.enqueue(job_id, "p", list(range(job.n_pilot)), [1.0] * job.n_pilot)
+                b.transition(job_id, (JobState.QUEUED,), JobState.PILOTING, fields)
             else:
-                self._enqueue_units(job)
-                b.transition(job_id, (JobState.QUEUED,), JobState.RENDERING, fields)
+                self._start(job, JobState.QUEUED, fields)
+            return
+        if job.state == JobState.PILOTING:
+            if job.pilot_done < job.n_pilot:
+                return
+            if not job.choice:
+                b.enqueue(job_id, "c", [0], [1.0])
+                return
+            self._start(job, JobState.PILOTING, {})
             return
         if job.state == JobState.BOOTSTRAPPING:
             if job.bootstrap_done < job.n_bootstrap:
@@ -79,6 +90,16 @@ class Scheduler:
                     b.fail_job(job_id, "no unit finished within the time budget")
                     return
                 b.transition(job_id, (JobState.RENDERING,), JobState.MERGING)
+
+    def _start(self, job: Job, state: JobState, fields: dict) -> None:
+        """Enqueue the bootstrap ranges (MLT) or the units and leave ``state``."""
+        if job.n_bootstrap:
+            self.backend.enqueue(job.id, "b", list(range(job.n_bootstrap)),
+                                 [1.0] * job.n_bootstrap)  # fmt: skip
+            self.backend.transition(job.id, (state,), JobState.BOOTSTRAPPING, fields)
+        else:
+            self._enqueue_units(job)
+            self.backend.transition(job.id, (state,), JobState.RENDERING, fields)
 
     def _enqueue_units(self, job: Job) -> None:
         plan = self.backend.get_plan(job.id) or {}

@@ -169,9 +169,9 @@ class Storage:
     @staticmethod
     def task_result_rel(job_id: str, tid: str, attempt: int) -> str:
         kind = tid[0]
-        if kind == "n":
-            return f"jobs/{job_id}/norm.a{attempt}.bin"
-        folder = {"b": "boot", "u": "units"}[kind]
+        if kind in ("n", "c"):  # the normalization, auto's choice (kept with the job)
+            return f"jobs/{job_id}/{'norm' if kind == 'n' else 'choice'}.a{attempt}.bin"
+        folder = {"p": "pilot", "b": "boot", "u": "units"}[kind]
         return f"jobs/{job_id}/{folder}/{tid}.a{attempt}.bin"
 
     @staticmethod
@@ -211,5 +211,5 @@ class Storage:
 
     def cleanup_intermediates(self, job_id: str) -> None:
         """Drop films, parts and checkpoints of a finished job; keep outputs and source."""
-        for sub in ("units", "boot", "merge"):
+        for sub in ("units", "boot", "pilot", "merge"):
             self.blobs.delete_tree(f"jobs/{job_id}/{sub}")

@@ -205,7 +205,15 @@ class WorkerAgent:
             "settings": job.settings,
             "out": self.storage.task_result_rel(t.job_id, t.tid, t.attempt),
         }
-        if t.kind == "b":
+        if t.kind == "p":
+            req.update(op="pilot", piece=t.index)
+        elif t.kind == "c":
+            parts = [self.backend.task_info(t.job_id, f"p{i}").get("result", "")
+                     for i in range(job.n_pilot)]  # fmt: skip
+            if not all(parts):
+                raise RuntimeError("the choice started before every pilot piece was done")
+            req.update(op="choose", parts=parts)
+        elif t.kind == "b":
             start, stop = job.bootstrap_ranges[t.index]
             req.update(op="bootstrap", start=start, stop=stop)
         elif t.kind == "n":
@@ -282,6 +290,8 @@ class WorkerAgent:
                         self._hand_back(t)
                     return
         if msg.get("ok"):
+            if msg.get("plan") is not None:  # auto's choice: its plan record goes first
+                self._retry(self.backend.set_plan, t.job_id, msg["plan"], what="set the plan")
             out = self._retry(
                 self.backend.complete,
                 t,

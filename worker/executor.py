@@ -8,12 +8,15 @@ loads it (and lets the kernel build its BVH) once per process.
 from __future__ import annotations
 
 import contextlib
+import json
 import multiprocessing as mp
 import os
 import time
 import traceback
 from collections import OrderedDict
 from typing import Any
+
+from mltfarm.services.jobs import plan_fields
 
 SCENE_CACHE = 4
 
@@ -65,7 +68,15 @@ class TaskRunner:
             op = req["op"]
             counts: dict[str, float] = {}
             extra: dict[str, str] = {}
-            if op == "bootstrap":
+            plan_rec: dict[str, Any] | None = None
+            if op == "pilot":
+                data = k.run_pilot(scene, s, int(req["piece"])).to_bytes()
+            elif op == "choose":
+                parts = [k.PilotPart.from_bytes(self.storage.read_bytes(p)) for p in req["parts"]]
+                chosen, plan = k.choose(scene, s, parts)
+                extra, plan_rec = plan_fields(chosen, plan)
+                data = json.dumps(chosen.options.get("auto", {})).encode()
+            elif op == "bootstrap":
                 data = k.run_bootstrap(scene, s, int(req["start"]), int(req["stop"])).to_bytes()
             elif op == "normalize":
                 parts = [
@@ -91,6 +102,7 @@ class TaskRunner:
                 "ok": True,
                 "counts": counts,
                 "extra": extra,
+                "plan": plan_rec,
                 "seconds": time.perf_counter() - t0,
             }
         except self.fatal as e:

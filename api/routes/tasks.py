@@ -30,15 +30,16 @@ from .jobs import COND, ERRORS, JobId, _get
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[Depends(require_token)])
 TASKS_TTL = 1.0
-KINDS = {"b": "bootstrap", "n": "normalize", "u": "unit"}
+KINDS = {"p": "pilot", "c": "choose", "b": "bootstrap", "n": "normalize", "u": "unit"}
 _tasks = SnapshotCache(TASKS_TTL, size=32)
 _bodies = SnapshotCache(TASKS_TTL, size=128)
 _metadata = SnapshotCache(math.inf, size=256)  # a finished job's EXR never changes
 
 
 def task_ids(job: Job) -> list[str]:
-    """Every task of the job in run order: b0.., n0 (MLT), u0.."""
-    tids = [f"b{i}" for i in range(job.n_bootstrap)]
+    """Every task of the job in run order: p0.., c0 (auto), b0.., n0 (MLT), u0.."""
+    tids = [f"p{i}" for i in range(job.n_pilot)] + (["c0"] if job.n_pilot else [])
+    tids += [f"b{i}" for i in range(job.n_bootstrap)]
     if job.is_mlt:
         tids.append("n0")
     return tids + [f"u{i}" for i in range(job.n_units)]

@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", type=Path, help="output folder (default docs/benchmarks/{quick,full})")
     p.add_argument("--scenes", nargs="+", help="built-in names or .json/.xml paths")
-    p.add_argument("--integrators", nargs="+", choices=INTEGRATORS + ["mlt"])
+    p.add_argument("--integrators", nargs="+", choices=[*INTEGRATORS, "mlt", "auto"])
     p.add_argument("--budgets", nargs="+", type=float, help="seconds per render")
     p.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     p.add_argument(
@@ -179,7 +179,7 @@ def run(cfg: dict[str, Any], args: argparse.Namespace) -> bool:
 
     from . import metrics
     from .references import load_reference
-    from .runner import Pool, render, scale_work, settings_for_budget
+    from .runner import Pool, render, render_for_budget, scale_work, settings_for_budget
 
     out: Path = cfg["out"]
     out.mkdir(parents=True, exist_ok=True)
@@ -214,11 +214,16 @@ def run(cfg: dict[str, Any], args: argparse.Namespace) -> bool:
                 b0 = min(cfg["budgets"])
                 s0 = kernel.RenderSettings(integrator=integ, seed=args.seeds[0], width=w, height=h,
                                            **overrides(args.set))  # fmt: skip
-                fitted = settings_for_budget(scene, s0, b0, pool.workers)
+                auto = integ == kernel.AUTO  # its pilot decides per budget, and is timed
+                fitted = s0 if auto else settings_for_budget(scene, s0, b0, pool.workers)
                 for seed in args.seeds:
                     for budget in cfg["budgets"]:
-                        s = dataclasses.replace(scale_work(fitted, budget / b0), seed=seed)
-                        r = render(pool, scene, s)
+                        if auto:
+                            s = dataclasses.replace(s0, seed=seed)
+                            r = render_for_budget(pool, scene, s, budget)
+                        else:
+                            s = dataclasses.replace(scale_work(fitted, budget / b0), seed=seed)
+                            r = render(pool, scene, s)
                         row = _row(label, integ, seed, budget, r, ref, flip)
                         rows.append(row)
                         print(f"{label:8s} {integ:6s} seed {seed} {budget:6g}s: wall "
@@ -288,6 +293,7 @@ def _row(label: str, integ: str, seed: int, budget: float, r: Any, ref: Any,
     mlt = r.settings.integrator in MLT_INTEGRATORS
     return {
         "scene": label, "integrator": integ, "seed": seed, "budget": budget,
+        "chosen": (r.meta.get("auto") or {}).get("chosen", r.settings.integrator),
         "seconds": r.wall_seconds, "mutations_or_samples": r.work, **err,
         "width": r.image.shape[1], "height": r.image.shape[0],
         "spp": "" if mlt else r.settings.spp,

@@ -42,6 +42,10 @@ def _boot_task(scene: Any, sd: dict[str, Any], a: int, b: int) -> bytes:
     return kernel.run_bootstrap(scene, s, a, b).to_bytes()
 
 
+def _pilot_task(scene: Any, sd: dict[str, Any], piece: int) -> bytes:
+    return kernel.run_pilot(scene, kernel.RenderSettings.from_dict(sd), piece).to_bytes()
+
+
 def _warm_task(scene: Any, sd: dict[str, Any]) -> float:
     t0 = time.perf_counter()
     kernel.context(scene, kernel.RenderSettings.from_dict(sd))
@@ -161,9 +165,30 @@ def scale_work(s: kernel.RenderSettings, factor: float) -> kernel.RenderSettings
 
 def render_for_budget(pool: Pool, scene: Any, s: kernel.RenderSettings, seconds: float,
                       probe_seconds: float = 1.0) -> Render:  # fmt: skip
+    if s.integrator == kernel.AUTO:
+        return _auto_for_budget(pool, scene, s, seconds, probe_seconds)
     t0 = time.perf_counter()
     fitted = settings_for_budget(scene, s, seconds, pool.workers, probe_seconds)
     probe = time.perf_counter() - t0
     r = render(pool, scene, fitted)
     r.probe_seconds = probe
+    return r
+
+
+def _auto_for_budget(pool: Pool, scene: Any, s: kernel.RenderSettings, seconds: float,
+                     probe_seconds: float) -> Render:  # fmt: skip
+    """auto in the budget: its pilot (planned for a ``seconds`` budget, so the same
+    choice as the farm's), then the chosen integrator fit to the time left, as every
+    fixed integrator is. The wall time and the image include the pilot."""
+    t0 = time.perf_counter()
+    sa = dataclasses.replace(s, time_budget=seconds)
+    sd = sa.to_dict()
+    parts = pool.map(_pilot_task, [(scene, sd, j) for j in range(kernel.plan(scene, sa).pilot)])
+    chosen, _ = kernel.choose(scene, sa, [kernel.PilotPart.from_bytes(p) for p in parts])
+    pilot = time.perf_counter() - t0
+    rest = dataclasses.replace(chosen, time_budget=None, spp=s.spp, mpp=s.mpp)
+    r = render_for_budget(pool, scene, rest, max(seconds - pilot, 0.1 * seconds), probe_seconds)
+    r.wall_seconds += pilot
+    r.timing["pilot_seconds"] = pilot
+    r.meta["auto"] = chosen.options["auto"]
     return r

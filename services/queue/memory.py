@@ -119,6 +119,11 @@ class MemoryBackend:
         with self._lock:
             return copy.deepcopy(self.plans.get(job_id))
 
+    def set_plan(self, job_id: str, plan: dict[str, Any]) -> None:
+        with self._lock:
+            if job_id in self.jobs:
+                self.plans[job_id] = copy.deepcopy(plan)
+
     def list_jobs(self, limit: int = 100, offset: int = 0) -> list[Job]:
         with self._lock:
             ids = list(reversed(self.order))[offset : offset + limit]
@@ -365,10 +370,14 @@ class MemoryBackend:
             elif kind == "b":
                 job.bootstrap_done += 1
                 self.done.setdefault((t.job_id, "b"), set()).add(idx)
+            elif kind == "p":
+                job.pilot_done += 1
+            elif kind == "c":
+                job.choice = result
             else:
                 job.norm = result
             for k, v in (extra or {}).items():
-                setattr(job, k, float(v) if k in Job._OPT_FLOAT or k in Job._FLOAT else v)
+                setattr(job, k, Job.parse_field(k, str(v)))
             w = self.workers.get(t.worker)
             if w is not None:
                 w["tasks_done"] = w.get("tasks_done", 0) + 1

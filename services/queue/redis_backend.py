@@ -29,7 +29,7 @@ from ..redis_keys import (
 from . import lua
 from .base import ClaimedTask, Outcome, QueueConfig, component_key, seconds_bucket
 
-_ACTIVE_STATES = ("bootstrapping", "rendering")
+_ACTIVE_STATES = ("piloting", "bootstrapping", "rendering")
 log = logging.getLogger("mltfarm.queue")
 
 
@@ -197,6 +197,11 @@ class RedisBackend:
     def get_plan(self, job_id: str) -> dict[str, Any] | None:
         v = self.r.get(self.k.plan(job_id))
         return json.loads(v) if v else None
+
+    def set_plan(self, job_id: str, plan: dict[str, Any]) -> None:
+        # xx: a job deleted meanwhile gets no orphan plan key
+        self.r.set(self.k.plan(job_id), json.dumps(plan), xx=True)
+        self._durable()
 
     def list_jobs(self, limit: int = 100, offset: int = 0) -> list[Job]:
         ids = self.r.zrevrange(self.k.jobs, offset, offset + limit - 1)

@@ -144,16 +144,21 @@ def prune(a: SceneAnalysis) -> dict[str, str]:
     return out
 
 
-_REPORTS: dict[tuple[str, int, int], dict[str, Any]] = {}
+_ANALYSES: dict[tuple[str, int, int], SceneAnalysis] = {}
+
+
+def of(ctx: SceneContext) -> SceneAnalysis:
+    """:func:`analyze`, once per scene and resolution (previews assemble the image again
+    and again, and auto's pilot pieces all consult it)."""
+    key = (ctx.scene.content_hash, ctx.camera.width, ctx.camera.height)
+    if key not in _ANALYSES:
+        if len(_ANALYSES) > 16:
+            _ANALYSES.clear()
+        _ANALYSES[key] = analyze(ctx)
+    return _ANALYSES[key]
 
 
 def report(ctx: SceneContext) -> dict[str, Any]:
-    """The analysis and what it prunes, for the EXR metadata (deterministic; once per
-    scene and resolution, as previews assemble the image again and again)."""
-    key = (ctx.scene.content_hash, ctx.camera.width, ctx.camera.height)
-    if key not in _REPORTS:
-        if len(_REPORTS) > 16:
-            _REPORTS.clear()
-        a = analyze(ctx)
-        _REPORTS[key] = {"analysis": a.to_dict(), "pruned": prune(a)}
-    return _REPORTS[key]
+    """The analysis and what it prunes, for the EXR metadata (deterministic)."""
+    a = of(ctx)
+    return {"analysis": a.to_dict(), "pruned": prune(a)}

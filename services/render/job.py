@@ -24,6 +24,10 @@ RNG_SAMPLES = 0  # a pt/bdpt unit
 RNG_DIRECT = 7  # a separate direct-lighting unit of the MLT family
 RNG_PROBE = 99  # the throughput probe of fit_to_time (never part of a render)
 
+# The integrator name that asks the farm to choose one (:mod:`.pilot`): a job with it
+# runs its pilot first, then continues as the chosen integrator's job.
+AUTO = "auto"
+
 
 class NoLightError(RuntimeError):
     """The bootstrap found no light-carrying path: the image would be black."""
@@ -51,6 +55,8 @@ class RenderSettings:
     def __post_init__(self) -> None:
         from .integrators import get  # the registry imports this module: look it up late
 
+        if self.integrator == AUTO:  # chains stay None: the chosen integrator's default
+            return
         integrator = get(self.integrator)  # raises ValueError naming the known ones
         if self.chains is None:
             object.__setattr__(self, "chains", integrator.traits.default_chains)  # frozen
@@ -84,6 +90,7 @@ class Plan:
     n_units: int
     unit_cost: list[float]
     order: list[int] | None = None  # the units' dispatch order; None: 0 .. n_units - 1
+    pilot: int = 0  # auto: pilot pieces to run (kernel.run_pilot) before any other work
 
 
 class Record:
@@ -165,6 +172,23 @@ class Normalization(Record):
     # (chains,) float64 splat gain per chain (mmlt: b_d n / (b n_d)); empty means all 1
     chain_gain: np.ndarray = field(default_factory=lambda: np.ones(0))
     b_se: float = 0.0  # standard error of b from the bootstrap samples' spread
+
+
+@dataclass
+class PilotPart(Record):
+    """One pilot piece of an auto job (:func:`.pilot.run_piece`): a candidate's image
+    at the pilot resolution and the counted work it took."""
+
+    piece: int
+    image: np.ndarray  # (h, w, 3) float64, the candidate's estimate of the pilot image
+    cost: float  # counted work, in estimated core-seconds (pilot.COST_WEIGHTS)
+    chain_cost: float  # the part of cost that scales with the amount of work (not setup)
+    work: float  # samples (pt, bdpt) or mutations (MLT family) in the piece
+    fixed_per_sample: float  # MLT: cost per bootstrap sample (the setup), else 0
+    passes: int
+    counts: dict[str, float]  # the counted items (setup_* for the bootstrap), for refits
+    b_rel_var: float = 0.0  # MLT: the passes' mean (b_se / b)^2, the bootstrap's scale noise
+    seconds: float = 0.0  # wall time, for refitting the weights only (not deterministic)
 
 
 def unit_rng(seed: int, kind: int, index: int) -> np.random.Generator:

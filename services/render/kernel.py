@@ -15,16 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from . import analysis, integrators, jit
+from . import analysis, integrators, jit, pilot
 from .accel import ACCEL_CACHE
 from .integrators import path as pt
 from .integrators.common import SceneContext
 from .job import (
+    AUTO,
     MAX_SAMPLES_PER_UNIT,
     BootstrapPart,
     Budget,
     NoLightError,
     Normalization,
+    PilotPart,
     Plan,
     Record,
     RenderSettings,
@@ -35,11 +37,11 @@ from .job import (
 from .scene.compiled import CompiledScene
 
 __all__ = [
-    "MAX_SAMPLES_PER_UNIT", "BootstrapPart", "Budget", "NoLightError", "Normalization",
-    "Plan", "Record", "RenderSettings", "UnitResult", "UnsupportedError", "assemble",
-    "context", "finish_bootstrap", "fit_to_time", "for_time_budget", "load_job_scene",
-    "merge_films", "plan",
-    "run_bootstrap", "run_unit", "timing_summary", "unit_rng", "warm_up",
+    "AUTO", "MAX_SAMPLES_PER_UNIT", "BootstrapPart", "Budget", "NoLightError",
+    "Normalization", "PilotPart", "Plan", "Record", "RenderSettings", "UnitResult",
+    "UnsupportedError", "assemble", "choose", "context", "finish_bootstrap", "fit_to_time",
+    "for_time_budget", "load_job_scene", "merge_films", "plan", "run_bootstrap",
+    "run_pilot", "run_unit", "timing_summary", "unit_rng", "warm_up",
 ]  # fmt: skip
 
 
@@ -68,6 +70,8 @@ def context(scene: CompiledScene, s: RenderSettings) -> SceneContext:
 
 # -- planning and units ------------------------------------------------------------------
 def check_supported(scene: CompiledScene, s: RenderSettings) -> None:
+    if s.integrator == AUTO:  # auto never picks what the scene does not support
+        return
     if scene.has_environment and not integrators.traits(s).environment:
         raise UnsupportedError(
             f"--integrator {s.integrator} does not support constant environment lights yet; "
@@ -76,8 +80,25 @@ def check_supported(scene: CompiledScene, s: RenderSettings) -> None:
 
 
 def plan(scene: CompiledScene, s: RenderSettings) -> Plan:
+    """The job's plan; for auto only its pilot (:func:`choose` plans the rest)."""
     check_supported(scene, s)
+    if s.integrator == AUTO:
+        names, _ = pilot.candidates(analysis.of(context(scene, s)))
+        return Plan([], 0, [], pilot=pilot.PIECES * len(names))
     return integrators.get(s.integrator).plan(scene, s)
+
+
+def run_pilot(scene: CompiledScene, s: RenderSettings, piece: int) -> PilotPart:
+    """Piece ``piece`` of an auto job's pilot (a pure function of its arguments)."""
+    return pilot.run_piece(context, scene, s, piece, analysis.of(context(scene, s)))
+
+
+def choose(scene: CompiledScene, s: RenderSettings, parts: list[PilotPart]
+           ) -> tuple[RenderSettings, Plan]:  # fmt: skip
+    """An auto job's choice from its pilot pieces: the chosen integrator's settings
+    (the report in ``options["auto"]``) and its plan for the rest of the job."""
+    chosen = pilot.choose(context, scene, s, parts, analysis.of(context(scene, s)))
+    return chosen, plan(scene, chosen)
 
 
 def for_time_budget(scene: CompiledScene, s: RenderSettings) -> RenderSettings:
@@ -87,6 +108,8 @@ def for_time_budget(scene: CompiledScene, s: RenderSettings) -> RenderSettings:
     if not s.time_budget:
         raise ValueError("for_time_budget needs settings with a time_budget")
     check_supported(scene, s)
+    if s.integrator == AUTO:  # choose() gives the chosen integrator its open settings
+        return s
     return integrators.get(s.integrator).for_time_budget(scene, s)
 
 
@@ -166,6 +189,8 @@ def assemble(
     if norm is not None:
         meta["b"] = norm.b
     ctx = context(scene, s)
+    if "auto" in (s.options or {}):
+        meta["auto"] = s.options["auto"]
     meta.update(integrator.report(ctx) or {})
     meta.update(analysis.report(ctx))
     return img.astype(np.float32), meta

@@ -23,6 +23,7 @@ import numpy as np
 # settings and encodes results exactly as with the real kernel (a copy here had drifted:
 # chains defaulted to 256).
 from mltfarm.services.render.kernel import (  # noqa: F401 (kernel API)
+    AUTO,
     Budget,
     Plan,
     RenderSettings,
@@ -118,7 +119,42 @@ def _wh(scene, s):
     return int(s.width or scene.width), int(s.height or scene.height)
 
 
+# auto: three pilot pieces; the choice is mmlt when the pieces' sum is odd, else pt (a
+# pure function of the pieces, so a retried or re-run choice decides the same)
+PILOT_PIECES = 3
+
+
+@dataclass
+class PilotPart:
+    piece: int
+    value: int
+
+    def to_bytes(self) -> bytes:
+        return json.dumps({"piece": self.piece, "value": self.value}).encode()
+
+    @staticmethod
+    def from_bytes(b: bytes) -> PilotPart:
+        d = json.loads(b)
+        return PilotPart(int(d["piece"]), int(d["value"]))
+
+
+def run_pilot(scene, s, piece):
+    return PilotPart(piece, int(_rng(scene, s, "pilot", piece).integers(0, 1000)))
+
+
+def choose(scene, s, parts):
+    import dataclasses
+
+    name = "mmlt" if sum(p.value for p in parts) % 2 else "pt"
+    report = {"chosen": name, "candidates": {n: {"rel_mse": 1.0} for n in ("pt", "mmlt")},
+              "pruned": {}, "excluded": {}}  # fmt: skip
+    chosen = dataclasses.replace(s, integrator=name, options={**s.options, "auto": report})
+    return chosen, plan(scene, chosen)
+
+
 def plan(scene, s: RenderSettings) -> Plan:
+    if s.integrator == AUTO:
+        return Plan([], 0, [], pilot=PILOT_PIECES)
     mlt = s.integrator in ("pssmlt", "mmlt", "mlt")
     n = max(1, math.ceil((s.mpp if mlt else s.spp) / 4))
     ranges = [(i * 1000, (i + 1) * 1000) for i in range(3)] if mlt else []

@@ -366,7 +366,10 @@ def test_client_bundles_a_scene_with_its_meshes(client, tmp_path):
     fc = FarmClient("http://testserver", TOKEN)
     fc.http = client
     client.headers.update(AUTH)
-    job = fc.submit(str(d / "s.json"), {"spp": 1})
+    job = fc.submit(str(d / "s.json"), {"integrator": "pt", "spp": 1})
     assert job["state"] == "queued"
     assert fc.job(job["id"])["id"] == job["id"]
-    assert fc.submit("cornell", {"spp": 1, "width": 8, "height": 8})["scene"] == "cornell"
+    assert (
+        fc.submit("cornell", {"integrator": "pt", "spp": 1, "width": 8, "height": 8})["scene"]
+        == "cornell"
+    )

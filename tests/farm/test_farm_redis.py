@@ -119,6 +119,21 @@ def test_mlt_end_to_end_bitwise(real_farm, tmp_path_factory):
     assert _direct_pixels(settings, "cornell").tobytes() == _exr_pixels(exr, tmp_path_factory)
 
 
+def test_auto_end_to_end_bitwise(real_farm, tmp_path_factory):
+    """auto on the farm: the pilot pieces and the choice go through the queue, the job goes
+    on as the chosen integrator's, and its EXR is the local render's, bit for bit."""
+    from .farmproc import assert_merged_once
+
+    settings = {"integrator": "auto", "spp": 4, "width": 32, "height": 24, "seed": 2}
+    job, exr = run_job(real_farm, "cornell", settings, timeout=240)
+    auto = job["auto"]
+    assert auto and auto["chosen"] == job["settings"]["integrator"] != "auto"
+    assert set(auto["candidates"]) | set(auto["excluded"]) >= {"pt", "bdpt"}
+    assert job["progress"]["tasks_done"] == job["progress"]["tasks_total"]
+    assert_merged_once(job)
+    assert exr == reference(tmp_path_factory, REAL, "cornell", settings)
+
+
 def test_auth_over_http(real_farm):
     for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "Basic eDp5"}):
         for path in ("/v1/jobs", "/v1/workers", "/metrics"):
@@ -142,7 +157,7 @@ def _zip(members: dict[str, bytes], link: str | None = None) -> bytes:
 
 def test_bad_input_gets_4xx_and_leaves_the_farm_alone(real_farm):
     c = real_farm.client()
-    good = c.submit("cornell", {"spp": 4, "width": 32, "height": 24})
+    good = c.submit("cornell", {"integrator": "pt", "spp": 4, "width": 32, "height": 24})
     auth = {"Authorization": f"Bearer {TOKEN}"}
     jh = {**auth, "content-type": "application/json"}
     scene = {
@@ -318,7 +333,7 @@ def test_sigterm_finishes_a_short_task_and_hands_back_a_long_one(fake_farm):
         )
 
     # a 30 s task: the grace period runs out, the task goes back to the queue
-    long = c.submit("veryslow", {"spp": 4, "priority": 9})
+    long = c.submit("veryslow", {"integrator": "pt", "spp": 4, "priority": 9})
     wid, cur = fake_farm.wait_for(lambda: holder(long["id"]), 90, "the long task to start")
     name = name_of(wid)
     t0 = time.monotonic()
@@ -337,7 +352,7 @@ def test_sigterm_finishes_a_short_task_and_hands_back_a_long_one(fake_farm):
     c.cancel(long["id"])
     fake_farm.start_worker(name)
     # a 0.5 s task: the worker finishes it before it exits
-    short = c.submit("slow", {"spp": 4, "priority": 9})
+    short = c.submit("slow", {"integrator": "pt", "spp": 4, "priority": 9})
     wid, cur = fake_farm.wait_for(lambda: holder(short["id"]), 90, "the short task to start")
     name = name_of(wid)
     fake_farm.signal(name, signal.SIGTERM)
@@ -366,7 +381,7 @@ def test_merger_restart_mid_job(fake_farm, tmp_path_factory):
 
 def test_cancel_stops_the_work_within_one_lease(fake_farm):
     c = fake_farm.client()
-    job = c.submit("veryslow", {"spp": 32})  # 8 units of 30 s
+    job = c.submit("veryslow", {"integrator": "pt", "spp": 32})  # 8 units of 30 s
     fake_farm.wait_for(
         lambda: (
             sum(
@@ -394,7 +409,7 @@ def test_cancel_stops_the_work_within_one_lease(fake_farm):
     states = {b.task_info(job["id"], f"u{i}")["state"] for i in range(8)}
     assert states <= {"dropped"}, states
     t1 = time.monotonic()
-    nxt = c.submit("tiny", {"spp": 4})
+    nxt = c.submit("tiny", {"integrator": "pt", "spp": 4})
     assert c.wait(nxt["id"], poll=0.1, timeout=30)["state"] == "done"
     assert time.monotonic() - t1 < 15
     with pytest.raises(ApiError) as e:
@@ -411,7 +426,7 @@ def test_redis_restart_with_aof_loses_no_job(tmp_path, tmp_path_factory):
         c = farm.client()
         jobs = [c.submit("slow", SLOW) for _ in range(2)]
         farm.wait_for(lambda: c.job(jobs[0]["id"])["progress"]["units_done"] >= 1, 60, "a unit")
-        late = c.submit("tiny", {"spp": 8})
+        late = c.submit("tiny", {"integrator": "pt", "spp": 8})
         rs.kill()  # SIGKILL: no shutdown save, only the AOF survives
         rs.start()
         for j in [*jobs, late]:

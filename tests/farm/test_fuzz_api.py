@@ -50,7 +50,7 @@ def farm(tmp_path_factory):
     try:
         f.up(workers=1)
         c = f.client()
-        done = [c.submit("tiny", {"spp": 8, "seed": 1})["id"],
+        done = [c.submit("tiny", {"integrator": "pt", "spp": 8, "seed": 1})["id"],
                 c.submit("tiny", {"integrator": "pssmlt", "mpp": 8, "seed": 2})["id"]]  # fmt: skip
         for jid in done:
             f.wait_for(lambda j=jid: c.job(j)["state"] == "done", 120, f"job {jid}")

@@ -57,7 +57,7 @@ def test_a_unit_that_always_fails_fails_the_job(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="u1 failed 3 times.*always fails"):
         render_local(
             "tiny",
-            RenderParams(spp=12),
+            RenderParams(integrator="pt", spp=12),
             tmp_path / "f.exr",
             workers=1,
             settings=_fs(ban_after_failures=5),
@@ -67,7 +67,8 @@ def test_a_unit_that_always_fails_fails_the_job(tmp_path, monkeypatch):
 
 
 def test_time_budget_stops_dispatching(tmp_path):
-    p = RenderParams(spp=160, time_budget=1.5)  # 40 units of 0.5 s: far more than the budget
+    # 40 units of 0.5 s: far more than the budget
+    p = RenderParams(integrator="pt", spp=160, time_budget=1.5)
     r = render_local("slow", p, tmp_path / "t.exr", workers=2, settings=_fs())
     assert r.job.state == "done" and 1 <= r.job.units_done < 40
     assert r.job.units_done + r.job.units_dropped == 40
@@ -79,4 +80,20 @@ def test_time_budget_stops_dispatching(tmp_path):
 
 def test_a_kernel_that_kills_its_process_fails_the_job_not_the_worker(tmp_path):
     with pytest.raises(RuntimeError, match="executor exited with code 3"):
-        render_local("crash", RenderParams(spp=8), tmp_path / "x.exr", workers=1, settings=_fs())
+        p = RenderParams(integrator="pt", spp=8)
+        render_local("crash", p, tmp_path / "x.exr", workers=1, settings=_fs())
+
+
+def test_auto_job_pilots_then_renders_as_the_chosen_integrator(tmp_path):
+    """The same bits with one or two workers, and the image of the chosen integrator's
+    job with the same settings (the fake kernel picks mmlt or pt from its pilot)."""
+    p = RenderParams(integrator="auto", spp=8, mpp=8, seed=5)
+    a = render_local("tiny", p, tmp_path / "a.exr", workers=1, settings=_fs())
+    b = render_local("tiny", p, tmp_path / "b.exr", workers=2, settings=_fs())
+    assert a.exr.read_bytes() == b.exr.read_bytes()
+    chosen = a.job.settings["integrator"]
+    assert chosen in ("pt", "mmlt") and a.job.pilot_done == 3 and a.job.choice
+    assert a.job.settings["options"]["auto"]["chosen"] == chosen
+    direct = render_local("tiny", p.model_copy(update={"integrator": chosen}),
+                          tmp_path / "c.exr", workers=2, settings=_fs())  # fmt: skip
+    assert a.exr.read_bytes() == direct.exr.read_bytes()

@@ -28,7 +28,7 @@ def farm(tmp_path):
     st = Storage(fs.storage_dir)
     scene = fk.load_job_scene("tiny")
     st.save_scene(scene)
-    params = RenderParams(spp=32)
+    params = RenderParams(integrator="pt", spp=32)
     s = fk.RenderSettings.from_dict(params.to_settings_dict())
     job, plan = make_job(scene, s, fk.plan(scene, s), params, 5, "tiny")
     b.create_job(job, plan)

@@ -130,7 +130,7 @@ def test_the_redis_result_store_on_a_cluster(tmp_path, tmp_path_factory, redis_c
     try:
         farm.up(workers=1)
         c = farm.client()
-        j = c.submit("tiny", {"spp": 24, "seed": 9})
+        j = c.submit("tiny", {"integrator": "pt", "spp": 24, "seed": 9})
         done = c.wait(j["id"], poll=0.2, timeout=120)
         assert done["state"] == "done", done
         assert_merged_once(done)

@@ -91,3 +91,44 @@ def test_a_job_no_live_worker_may_run_fails():
     s.tick()
     got = b.get_job(j.id)
     assert got.state == JobState.FAILED and "segfault" in got.error
+
+
+def test_auto_job_pilots_chooses_once_and_continues_as_the_chosen_job():
+    """p0.. then c0, whose result rebases the job onto the chosen settings and plan
+    (as the worker does: the plan record first, then the job fields with the result);
+    a restarted scheduler never enqueues the pilot or the choice again."""
+    import json
+
+    from mltfarm.services.jobs import plan_fields
+    from mltfarm.services.render.kernel import Plan, RenderSettings
+
+    b = MemoryBackend()
+    s = Scheduler(b, FarmSettings())
+    j = Job(id=new_job_id(), n_pilot=3, settings={"integrator": "auto", "spp": 4},
+            created_at=time.time(), width=4, height=3)  # fmt: skip
+    b.create_job(j, {"bootstrap_ranges": [], "n_units": 0, "unit_cost": []})
+    s.tick()
+    assert b.get_job(j.id).state == JobState.PILOTING
+    assert _finish_all(b) == ["p0", "p1", "p2"]
+    s.tick()
+    chosen = RenderSettings(integrator="pssmlt", mpp=4, options={"auto": {"chosen": "pssmlt"}})
+    fields, rec = plan_fields(chosen, Plan([(0, 10), (10, 20)], 2, [1.0, 2.0], [1, 0]))
+    t = b.claim("w", "w/0", True)
+    assert t.tid == "c0" and not isinstance(b.claim("w", "w/1", True), ClaimedTask)
+    b.set_plan(j.id, rec)
+    b.complete(t, "r/c0", {}, 0.1, fields)
+    Scheduler(b, FarmSettings()).tick()  # a restarted scheduler goes on, it does not re-decide
+    got = b.get_job(j.id)
+    assert got.state == JobState.BOOTSTRAPPING and got.choice == "r/c0"
+    assert got.settings["integrator"] == "pssmlt" and got.n_units == 2 and got.n_bootstrap == 2
+    assert json.dumps(got.settings["options"]) == json.dumps(chosen.options)
+    assert _finish_all(b) == ["b0", "b1"]
+    s.tick()
+    assert _finish_all(b, extra={"b": "0.5"}) == ["n0"]
+    s.tick()
+    assert _finish_all(b) == ["u1", "u0"]  # the chosen plan's dispatch order
+    s.tick()
+    got = b.get_job(j.id)
+    progress = got.progress()
+    assert got.state == JobState.MERGING and got.pilot_done == 3
+    assert progress["tasks_done"] == progress["tasks_total"] == 3 + 1 + 2 + 1 + 2

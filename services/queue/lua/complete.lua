@@ -29,6 +29,10 @@ if kind == 'u' then
 elseif kind == 'b' then
   redis.call('HINCRBY', KJ, 'bootstrap_done', 1)
   redis.call('SADD', KDB, idx)
+elseif kind == 'p' then
+  redis.call('HINCRBY', KJ, 'pilot_done', 1)
+elseif kind == 'c' then
+  redis.call('HSET', KJ, 'choice', result)
 else
   redis.call('HSET', KJ, 'norm', result)
 end

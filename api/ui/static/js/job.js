@@ -17,6 +17,7 @@ export function mount(root, { id }) {
   const stats = h("section", { class: "panel", id: "job-stats" });
   const chart = h("section", { class: "panel", id: "job-chart" }, h("h2", {}, "Progress over time"));
   const settings = h("section", { class: "panel", id: "job-settings" });
+  const auto = h("section", { class: "panel", id: "job-auto", hidden: true });
   const metadata = h("section", { class: "panel", id: "job-metadata", hidden: true });
   const tasks = h("section", { class: "panel wide", id: "job-tasks" });
   fill(
@@ -24,7 +25,7 @@ export function mount(root, { id }) {
     h("div", { class: "toolbar" }, h("a", { href: "#/jobs", class: "back" }, "← Jobs"), title, actions),
     error,
     h("div", { class: "job-grid" }, preview.el, h("div", { class: "side" }, summary, stats, chart)),
-    h("div", { class: "job-grid lower" }, settings, metadata),
+    h("div", { class: "job-grid lower" }, settings, h("div", { class: "side" }, auto, metadata)),
     tasks,
   );
 
@@ -128,8 +129,27 @@ export function mount(root, { id }) {
         else rows.push([`${prefix}${k}`, v === null ? "default" : typeof v === "string" ? v : JSON.stringify(v)]);
       }
     };
-    walk(job.settings, "");
+    const { auto: report, ...opts } = job.settings.options || {};
+    walk({ ...job.settings, options: opts }, "");
     fill(settings, h("h2", {}, "Settings"), keyValues(rows, "settings-table"));
+    renderAuto();
+  }
+
+  // integrator auto: what the pilot chose, the candidates' estimated relMSE, what was left out
+  function renderAuto() {
+    const a = job.auto;
+    auto.hidden = !a;
+    if (!a) return;
+    const ranked = Object.entries(a.candidates || {}).sort((x, y) => x[1].rel_mse - y[1].rel_mse);
+    const best = ranked.length ? ranked[0][1].rel_mse : 1;
+    const table = h(
+      "table",
+      { class: "grid compact", id: "auto-table" },
+      h("thead", {}, h("tr", {}, ["Candidate", "Estimated relMSE", "× best"].map((c) => h("th", {}, c)))),
+      h("tbody", {}, ranked.map(([n, c]) => h("tr", { class: n === a.chosen ? "chosen" : "" }, h("td", {}, n), h("td", { class: "num" }, number(c.rel_mse, 3)), h("td", { class: "num" }, number(c.rel_mse / best, 3))))),
+    );
+    const left = Object.entries({ ...(a.pruned || {}), ...(a.excluded || {}) }).map(([k, why]) => [k, why]);
+    fill(auto, h("h2", {}, "Auto"), h("p", { id: "auto-chosen" }, "Chose ", h("strong", {}, a.chosen)), table, left.length ? keyValues(left, "auto-pruned") : null);
   }
 
   function keyValues(rows, tid) {

@@ -5,7 +5,7 @@ import { badge, clock, fill, h, progressBar } from "./dom.js";
 import { TERMINAL, elapsedText, etaText, fraction, jobHref, unitsText, workText } from "./jobinfo.js";
 import { Poller } from "./poll.js";
 
-const STATES = ["queued", "bootstrapping", "rendering", "merging", "done", "failed", "canceled"];
+const STATES = ["queued", "piloting", "bootstrapping", "rendering", "merging", "done", "failed", "canceled"];
 
 export function mount(root, params) {
   const state = STATES.includes(params.state) ? params.state : "";

@@ -5,7 +5,7 @@ import { ApiError, call, get } from "./api.js";
 import { fill, h } from "./dom.js";
 import { MLT } from "./jobinfo.js";
 
-const INTEGRATORS = ["pt", "bdpt", "pssmlt", "mmlt", "mlt"];
+const INTEGRATORS = ["auto", "pt", "bdpt", "pssmlt", "mmlt", "mlt"];
 const FIELDS = ["scene", "upload", "integrator", "width", "height", "spp", "mpp", "time_budget", "seed", "priority", "chains", "bootstrap"];
 
 function field(name, label, input, hint) {
@@ -34,7 +34,7 @@ export function mount(root) {
   const upload = h("input", { type: "file", accept: ".xml,.json,.zip,.tar,.tgz,.gz" });
   const sceneFile = h("input", { type: "text", placeholder: "only for bundles with several scenes", maxlength: 255 });
   const integrator = h("select", {}, INTEGRATORS.map((i) => h("option", { value: i }, i)));
-  integrator.value = "mmlt";
+  integrator.value = "auto";
   const inputs = {
     width: num({ min: 1, max: 65536, placeholder: "scene's" }),
     height: num({ min: 1, max: 65536, placeholder: "scene's" }),

@@ -1,0 +1,300 @@
+"""``--integrator auto`` (issue 18): a seeded pilot picks the estimator a scene needs.
+
+1. :mod:`.analysis` prunes what the scene cannot use (:func:`candidates`).
+2. The pilot renders each surviving candidate in :data:`PIECES` independent pieces at a
+   reduced resolution (:func:`run_piece`; pieces are farm tasks like any other).
+3. :func:`choose` estimates each candidate's relMSE at the job's budget from the spread
+   between its pieces, with no reference: the per-pixel variance per unit of work, over
+   the pooled mean of every candidate squared (pbrt's MRSE, :data:`EPS` as the benchmarks
+   use), divided by the work the candidate could do in the budget. The lowest wins.
+
+The cost of a piece is *counted* work (rays, shaded vertices, mutations, bootstrap
+samples, each with a weight in :data:`COST_WEIGHTS`), never wall time, so the choice is a
+pure function of (scene, settings, seed) and the EXR stays bitwise reproducible whatever
+the farm does. The weights turn counts into estimated core-seconds; refit them with
+``python -m mltfarm.services.bench.pilot_cost`` when the kernels' relative speeds change
+(a wrong weight costs efficiency, never correctness).
+
+The pilot's own samples are not kept: the main run is a fresh render of the chosen
+integrator (keeping pt/bdpt pieces would be unbiased but the pieces are at the pilot's
+resolution).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from . import analysis, integrators
+from .analysis import SceneAnalysis
+from .integrators.common import SceneContext
+from .job import NoLightError, PilotPart, RenderSettings, UnitResult
+from .scene.compiled import CompiledScene
+
+Context = Callable[[CompiledScene, RenderSettings], SceneContext]
+
+PIECES = 4  # independent pieces per candidate; their spread is the variance estimate
+PILOT_PIXELS = 64 * 64  # the pilot renders at most this many pixels (same aspect)
+PILOT_SHARE = 0.1  # of a time budget, at most
+NOMINAL_WORKERS = 2  # core-seconds per second of budget the pilot plans for
+PIECE_COST = 0.15  # core-seconds of counted work per piece without a time budget
+MAX_PASSES = 64
+MLT_PASS = {"mpp": 4.0, "bootstrap": 4096, "chains": 512}  # one mini-render of a chain piece
+EPS = 0.01  # relMSE's epsilon, as services/bench/metrics
+MISSING_Z = 4.0  # a candidate this many standard errors darker than the others misses light
+# core-seconds per counted item: the non-negative least-squares fit of 68 pieces' wall
+# times on cornell, door, egg and pool (services/bench/pilot_cost, 2026-12-24, load ~3).
+# Rays carry the cost; mutations and bootstrap samples add nothing the rays don't.
+COST_WEIGHTS = {"rays": 3.45e-7, "vertices": 2.4e-9, "mutations": 0.0, "samples": 1.23e-7,
+                "bootstrap": 0.0}  # fmt: skip
+
+
+# -- what runs -----------------------------------------------------------------------------
+def candidates(a: SceneAnalysis) -> tuple[list[str], dict[str, str]]:
+    """The integrators auto may choose for a scene, and what the analysis pruned."""
+    pruned = analysis.prune(a)
+    names = [n for n in integrators.names() if n not in pruned]
+    return names or ["pt"], pruned
+
+
+def candidate_options(name: str, a: SceneAnalysis, user: dict[str, Any]) -> dict[str, Any]:
+    """The options auto gives a candidate: the user's, then what the analysis implies
+    (no specular chain to perturb: no caustic or multi-chain perturbation; only point
+    or spot lights: direct light from a path tracer)."""
+    opts = dict(user)
+    opts.pop("auto", None)
+    if name == "mlt" and not a.specular:
+        mix = dict(opts.get("mlt_mutations") or {})
+        mix.update(caustic=0.0, multichain=0.0)
+        opts["mlt_mutations"] = mix
+    if name in ("mmlt", "mlt") and a.only_delta_lights:
+        opts.setdefault("separate_direct", True)
+    return opts
+
+
+def pilot_size(scene: CompiledScene, s: RenderSettings) -> tuple[int, int]:
+    """The pilot's (width, height): the job's, shrunk by a whole factor to fit."""
+    w, h, _ = s.resolved(scene)
+    f = max(1, math.ceil(math.sqrt(w * h / PILOT_PIXELS)))
+    return max(1, w // f), max(1, h // f)
+
+
+def piece_target(n_pieces: int, s: RenderSettings) -> float:
+    """Counted work (core-seconds) per piece: PILOT_SHARE of a time budget on
+    NOMINAL_WORKERS cores, or PIECE_COST."""
+    if s.time_budget:
+        return PILOT_SHARE * s.time_budget * NOMINAL_WORKERS / max(n_pieces, 1)
+    return PIECE_COST
+
+
+def _seed(seed: int, *key: int) -> int:
+    return int(np.random.SeedSequence([seed, 0xA070, *key]).generate_state(1, np.uint32)[0])
+
+
+# -- one piece -----------------------------------------------------------------------------
+def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: int,
+              a: SceneAnalysis) -> PilotPart:  # fmt: skip
+    """Piece ``piece`` of the pilot: candidate ``piece // PIECES``, rendered in passes
+    (independent mini-renders) until its counted work reaches the target."""
+    names, _ = candidates(a)
+    name = names[piece // PIECES]
+    integ = integrators.get(name)
+    pw, ph = pilot_size(scene, s)
+    target = piece_target(PIECES * len(names), s)
+    t0 = time.perf_counter()
+    img = np.zeros((ph, pw, 3))
+    setup: dict[str, float] = {}
+    chain: dict[str, float] = {}
+    passes = 0
+    b_rel_var = 0.0
+    while passes < MAX_PASSES and (passes == 0 or cost(setup) + cost(chain) < target):
+        sp = RenderSettings(
+            integrator=name, spp=1, seed=_seed(s.seed, piece, passes), max_depth=s.max_depth,
+            width=pw, height=ph, p_large=s.p_large,
+            options=candidate_options(name, a, s.options), **_pass_work(integ))  # fmt: skip
+        try:
+            im, su, ch, bv = _one_pass(context(scene, sp), scene, sp, integ)
+        except NoLightError:
+            return PilotPart(piece, np.zeros((ph, pw, 3)), 0.0, 0.0, 0.0, 0.0, 0, {},
+                             seconds=time.perf_counter() - t0)  # fmt: skip
+        img += im
+        b_rel_var += bv
+        for acc, new in ((setup, su), (chain, ch)):
+            for k, v in new.items():
+                acc[k] = acc.get(k, 0.0) + v
+        passes += 1
+    work = chain.get("mutations", 0.0) or chain.get("samples", 0.0)
+    fixed = cost(setup) / max(setup.get("bootstrap", 0.0), 1.0)
+    counts = {**{f"setup_{k}": v for k, v in setup.items()}, **chain}
+    return PilotPart(piece, img / passes, cost(setup) + cost(chain), cost(chain), work,
+                     fixed, passes, counts, b_rel_var / passes,
+                     time.perf_counter() - t0)  # fmt: skip
+
+
+def _pass_work(integ: integrators.Integrator) -> dict[str, Any]:
+    return dict(MLT_PASS) if integ.traits.metropolis else {}
+
+
+def cost(counts: dict[str, float]) -> float:
+    """Counted work in estimated core-seconds."""
+    return float(sum(w * counts.get(k, 0.0) for k, w in COST_WEIGHTS.items()))
+
+
+def _one_pass(ctx: SceneContext, scene: CompiledScene, s: RenderSettings,
+              integ: integrators.Integrator
+              ) -> tuple[np.ndarray, dict[str, float], dict[str, float], float]:  # fmt: skip
+    """(image, counted setup, counted work that scales with the amount, (b_se / b)^2)
+    of one mini-render; setup is the bootstrap (rays and samples) of the MLT family."""
+    pl = integ.plan(scene, s)
+    rays0 = ctx.accel.rays
+    parts = [integ.run_bootstrap(ctx, s, a, b) for a, b in pl.bootstrap_ranges]
+    norm = integ.finish_bootstrap(scene, s, parts)
+    n_boot = float(sum(b - a for a, b in pl.bootstrap_ranges))
+    setup = {"rays": float(ctx.accel.rays - rays0), "bootstrap": n_boot}
+    rays1 = ctx.accel.rays
+    total: UnitResult | None = None
+    for u in range(pl.n_units):
+        film, counts = integ.run_unit(ctx, s, u, norm)
+        if total is None:
+            total = UnitResult(film=film.copy(), counts=dict(counts))
+        else:
+            total.film += film
+            for k, v in counts.items():
+                total.counts[k] = total.counts.get(k, 0.0) + float(v)
+    assert total is not None
+    c = total.counts
+    chain = {"rays": float(ctx.accel.rays - rays1), "vertices": c.get("vertices", 0.0),
+             "mutations": c.get("mutations", 0.0),
+             "samples": c.get("samples", 0.0) + c.get("direct_samples", 0.0)}  # fmt: skip
+    b_rel_var = (norm.b_se / norm.b) ** 2 if norm is not None and norm.b > 0 else 0.0
+    return integ.image(scene, s, total, norm), setup, chain, float(b_rel_var)
+
+
+# -- the choice ----------------------------------------------------------------------------
+@dataclasses.dataclass
+class _Estimate:
+    mean: np.ndarray  # (h, w, 3) the work-weighted mean of the pieces
+    var_cost: np.ndarray  # (h, w, 3) per-pixel variance times chain cost (variance per work)
+    m: np.ndarray  # (PIECES,) image means of the pieces
+    fixed: float  # cost per bootstrap sample
+    per_work: float  # chain cost per sample or mutation at the pilot's resolution
+    b_var_sample: float  # MLT: (b_se / b)^2 times bootstrap samples (b's noise per sample)
+
+
+def _estimate(parts: list[PilotPart]) -> _Estimate:
+    """The pieces' mean and variance per unit of work. An MLT piece's image carries its
+    small bootstrap's error in b as a scale on the whole image, which the main run's far
+    larger bootstrap shrinks and its chains do not: that part is taken out here (each
+    piece rescaled to the common mean) and added back at the main run's bootstrap size
+    (:func:`choose`)."""
+    wts = np.array([p.chain_cost for p in parts])
+    imgs = np.stack([p.image for p in parts])
+    m = imgs.mean(axis=(1, 2, 3))
+    n_boot = np.array([p.counts.get("setup_bootstrap", 0.0) / max(p.passes, 1) for p in parts])
+    b_var_sample = float(np.mean([p.b_rel_var for p in parts] * n_boot))
+    if b_var_sample > 0 and np.all(m > 0):
+        imgs = imgs * (np.dot(wts, m) / wts.sum() / m)[:, None, None, None]
+    mean = np.tensordot(wts, imgs, 1) / wts.sum()
+    # pieces with more work have less variance: var_r = sigma^2 / W_r
+    var_cost = np.tensordot(wts, (imgs - mean) ** 2, 1) / (len(parts) - 1)
+    per_work = float(wts.sum() / max(sum(p.work for p in parts), 1.0))
+    return _Estimate(mean, var_cost, m, float(np.mean([p.fixed_per_sample for p in parts])),
+                     per_work, b_var_sample)  # fmt: skip
+
+
+def choose(context: Context, scene: CompiledScene, s: RenderSettings,
+           parts: list[PilotPart], a: SceneAnalysis) -> RenderSettings:  # fmt: skip
+    """The chosen integrator's settings for the rest of the job, with the report of the
+    choice in ``options["auto"]``."""
+    names, pruned = candidates(a)
+    by = {n: sorted((p for p in parts if p.piece // PIECES == i), key=lambda p: p.piece)
+          for i, n in enumerate(names)}  # fmt: skip
+    excluded: dict[str, str] = {}
+    est: dict[str, _Estimate] = {}
+    for n, ps in by.items():
+        if len(ps) < 2 or any(p.passes == 0 or p.chain_cost <= 0 for p in ps):
+            excluded[n] = "its pilot found no light-carrying path"
+        else:
+            est[n] = _estimate(ps)
+    _exclude_dark(est, excluded)
+    w, h, _ = s.resolved(scene)
+    pw, ph = pilot_size(scene, s)
+    ref = np.mean([e.mean for e in est.values()], axis=0) if est else np.zeros(0)
+    budget = _budget(s, est, w * h, pw * ph)
+    table: dict[str, dict[str, float]] = {}
+    for n, e in est.items():
+        n_boot = _main_bootstrap(s, n)
+        fixed = e.fixed * n_boot
+        room = max(budget - fixed, 1e-3 * budget)
+        # chains: variance per work over the work the budget leaves, at the job's pixels;
+        # the bootstrap: b's relative variance at its size, on every pixel alike
+        chains = e.var_cost / room * (w * h) / (pw * ph)
+        scale = e.mean**2 * e.b_var_sample / max(n_boot, 1)
+        rel = float(np.mean((chains + scale) / (ref + EPS) ** 2))
+        table[n] = {"rel_mse": rel, "efficiency": 1.0 / max(rel * budget, 1e-300),
+                    "cost_per_work": e.per_work, "setup_cost": fixed}  # fmt: skip
+    # nothing usable (no piece found light): the path tracer finds whatever can be found
+    chosen = min(table, key=lambda n: table[n]["rel_mse"]) if table else "pt"
+    report = {"chosen": chosen, "candidates": table, "pruned": pruned, "excluded": excluded,
+              "budget_core_seconds": budget,
+              "pilot": {"pieces": len(parts), "resolution": [pw, ph],
+                        "cost_core_seconds": float(sum(p.cost for p in parts))}}  # fmt: skip
+    return _chosen_settings(scene, s, chosen, a, est.get(chosen), budget, report)
+
+
+def _exclude_dark(est: dict[str, _Estimate], excluded: dict[str, str]) -> None:
+    """Drop a candidate whose pieces are significantly darker than the others': it
+    misses light that they find (a path tracer and a small light seen via glass)."""
+    if len(est) < 2:
+        return
+    stats = {n: (float(e.m.mean()), float(e.m.std(ddof=1) / math.sqrt(len(e.m))))
+             for n, e in est.items()}  # fmt: skip
+    for n, (m, se) in stats.items():
+        others = [v for k, v in stats.items() if k != n]
+        mo = float(np.mean([v[0] for v in others]))
+        se_o = math.sqrt(sum(v[1] ** 2 for v in others)) / len(others)
+        z = (m - mo) / max(math.hypot(se, se_o), 1e-300)
+        if z < -MISSING_Z and m < 0.95 * mo:
+            excluded[n] = f"misses light the others find: image mean {m:.4g} against " \
+                          f"{mo:.4g} (z {z:.1f})"  # fmt: skip
+    for n in excluded:
+        est.pop(n, None)
+
+
+def _main_bootstrap(s: RenderSettings, name: str) -> int:
+    return s.bootstrap if integrators.get(name).traits.metropolis else 0
+
+
+def _budget(s: RenderSettings, est: dict[str, _Estimate], n_pix: int, n_pilot: int) -> float:
+    """The main run's counted work: the rest of a time budget, or what ``s.spp``
+    samples per pixel of the path tracer cost."""
+    if s.time_budget:
+        return (1.0 - PILOT_SHARE) * s.time_budget * NOMINAL_WORKERS
+    pt = est.get("pt")
+    per_sample = pt.per_work if pt is not None else COST_WEIGHTS["rays"] * 4
+    return float(s.spp * n_pix * per_sample)
+
+
+def _chosen_settings(scene: CompiledScene, s: RenderSettings, name: str, a: SceneAnalysis,
+                     e: _Estimate | None, budget: float, report: dict[str, Any]
+                     ) -> RenderSettings:  # fmt: skip
+    """With a time budget, the chosen integrator's open-ended settings (the deadline
+    ends the render); without, the work its counted cost per sample or mutation buys."""
+    integ = integrators.get(name)
+    opts = candidate_options(name, a, s.options)
+    opts["auto"] = report
+    base = dataclasses.replace(s, integrator=name, options=opts)
+    if s.time_budget:
+        return integ.for_time_budget(scene, base)
+    w, h, _ = s.resolved(scene)
+    per = e.per_work if e is not None else COST_WEIGHTS["rays"] * 4
+    room = max(budget - (e.fixed if e else 0.0) * _main_bootstrap(s, name), 0.0)
+    amount = room / max(per, 1e-300) / (w * h)
+    if integ.traits.metropolis:
+        return dataclasses.replace(base, mpp=max(1.0, round(amount, 3)))
+    return dataclasses.replace(base, spp=max(1, int(round(amount))))
