@@ -3,10 +3,12 @@ convergence to the BDPT/PT reference, and numerics on the caustic scenes.
 
 Detailed balance: on a 4x4-pixel scene (a diffuse floor and back wall lit by a small
 area light, optionally with a mirror or a glass sheet, paths of up to 3 edges),
-8192 chains start from the resampled bootstrap and run one mutation (plus the
-bidirectional mutation, for ergodicity). The histogram of their final states over
-(pixel, path length) must match the distribution implied by f, which we compute
-with BDPT, split by path length, under a chi^2 test.
+8192 chains start from paths distributed as f (or the renderer's bootstrap) and run
+200 steps of one mutation (plus the bidirectional mutation, for ergodicity). The
+histogram of their final states over (pixel, path length) must match the distribution
+implied by f, which we compute with BDPT, split by path length, under a chi^2 test.
+test_power shows this test's power: each mutation's ratio made wrong fails it at these
+sizes.
 """
 
 from __future__ import annotations
@@ -85,8 +87,10 @@ def tiny(kind: str = "diffuse", M: int = M):
 
 
 @cache
-def reference_bins(kind: str, M: int = M, n_samples: int = 1 << 19) -> np.ndarray:
-    """(pixels, path length) luminance of f, by BDPT with every strategy split by length."""
+def reference_bins(kind: str, M: int = M, n_samples: int = 1 << 20) -> np.ndarray:
+    """(pixels, path length) luminance of f, by BDPT with every strategy split by length.
+    The chi^2 takes it as exact: at 2^20 samples its noise (batch means) adds about 1 %
+    (glass) to 3.5 % (lamp) to the chi^2 against BALANCE_CHAINS chains."""
     cs = tiny(kind, M)
     ctx = K.context(cs, K.RenderSettings(integrator="bdpt", max_depth=M))
     s_, t_ = bdpt.strategy_table(ctx, M)
@@ -245,10 +249,23 @@ SLOW_CASES = [
 ]
 
 
+# The default cases' sizes, which test_power's companions (a wrong ratio must fail) use
+# too. At 60 steps of 4096 chains three wrong ratios passed: bidir's and caustic's x1.5
+# on half the pixels (chi2 41.6 and 52.8 / 29 dof) and the lens perturbation's dropped
+# T ratio (19.4 / 29, below).
+BALANCE_STEPS, BALANCE_CHAINS = 200, 8192
+
+
 def _check_balance(name: str, kind: str, weights: dict[str, float], steps: int,
                    n_chains: int) -> None:  # fmt: skip
     depth = 4 if name == "multichain" or kind.endswith("4") else M  # L S D S E: 4 edges
-    opts = {"mlt_caustic_theta2": 0.5, "mlt_multichain_theta2": 0.5}
+    # Lens moves of up to 4 pixels (default: 0.5, 5 % of the image): the lens T ratio
+    # j(x) / j(y), j = d raster / dA at the moved vertex, varies 2.7x across the glass
+    # image (f-weighted mean of j per row, directly seen paths: 1.0, 0.85, 0.65, 1.67),
+    # but a 0.5 pixel move changes it by 5 % (mean |log ratio|): with the ratio dropped
+    # the chains drift to f j too slowly to show (chi2 35.4 / 29 dof at 200 steps of 8192
+    # chains; 165 / 29 with these moves).
+    opts = {"mlt_caustic_theta2": 0.5, "mlt_multichain_theta2": 0.5, "mlt_lens_r2": 4.0}
     h, counts = chain_histogram(kind, weights, steps, n_chains, opts=opts, M=depth)
     stat, pval, dof = chi2_pvalue(h, reference_bins(kind, depth), counts["chi2_inflation"])
     print(f"{name} on {kind}: chi2 {stat:.1f} dof {dof} p {pval:.3g}; "
@@ -262,7 +279,7 @@ def _check_balance(name: str, kind: str, weights: dict[str, float], steps: int,
 
 @pytest.mark.parametrize("name,kind,weights", CASES, ids=[f"{c[0]}-{c[1]}" for c in CASES])
 def test_detailed_balance(name: str, kind: str, weights: dict[str, float]) -> None:
-    _check_balance(name, kind, weights, steps=60, n_chains=4096)
+    _check_balance(name, kind, weights, steps=BALANCE_STEPS, n_chains=BALANCE_CHAINS)
 
 
 @pytest.mark.slow

@@ -125,30 +125,16 @@ def _balance_case(name: str):
     raise KeyError(name)
 
 
-def _too_weak(reason: str):
-    """A companion that passed when it was run: the chi^2 test cannot see this error
-    (pytest.raises' "DID NOT RAISE" is a Failed). Strict: a stronger test XPASSes."""
-    return pytest.mark.xfail(raises=pytest.fail.Exception, strict=True, reason=reason)
-
-
-# Measured (4096 chains, 60 steps, under load): dropped ratio: bidir chi2 197/29 dof,
-# caustic 85/29, lens_subpath 1503/29, multichain 109/40 (all caught). x1.5 on half the
-# pixels: lens 89/29, lens_subpath 77/29, multichain 144/40 (caught).
-WEAK = {
-    ("lens", "dropped"): _too_weak(
-        "lens T ratio dropped: chi2 19.4 / 29 dof (p 0.91). The ratio is the lens edge's "
-        "Jacobian j(x)/j(y), probably ~1 for the small perturbations on a 4x4 image "
-        "(not checked): the test needs a scene where j varies"),
-    ("bidir", "x1.5"): _too_weak(
-        "bidir ratio x1.5 on half the pixels: chi2 41.6 / 29 dof (p 0.061 > 1e-3): "
-        "60 steps of 4096 chains are too few for bidir's 17 % acceptance"),
-    ("caustic", "x1.5"): _too_weak(
-        "caustic ratio x1.5 on half the pixels: chi2 52.8 / 29 dof (p 0.0045 > 1e-3)"),
-}  # fmt: skip
+# Measured at test_mlt_veach's BALANCE_STEPS x BALANCE_CHAINS (200 x 8192, seed 1, lens
+# moves of up to 4 pixels; critical chi2 at p 1e-3: 58.3 for 29 dof, 77.4 for 43).
+# Dropped ratio: bidir chi2 884 / 29 dof, lens 165 / 29, caustic 174 / 29, lens_subpath
+# 3829 / 29, multichain 268 / 43. x1.5 on half the pixels: bidir 88 / 29, lens 122 / 29,
+# caustic 100 / 29, lens_subpath 80 / 29, multichain 127 / 43. Seeds 2-4 of the three
+# that passed at 60 x 4096 (bidir x1.5 41.6 / 29, caustic x1.5 52.8 / 29, lens dropped
+# 19.4 / 29): bidir x1.5 104, 87, 81; caustic x1.5 107, 100, 116; lens dropped 105,
+# 125, 131.
 BALANCE_COMPANIONS = [
-    pytest.param(name, how, marks=WEAK.get((name, how), ()), id=f"{name}-{how}")
-    for name in MUTATORS
-    for how in ("dropped", "x1.5")
+    pytest.param(name, how, id=f"{name}-{how}") for name in MUTATORS for how in ("dropped", "x1.5")
 ]
 
 
@@ -156,7 +142,10 @@ BALANCE_COMPANIONS = [
 @pytest.mark.slow
 @pytest.mark.parametrize("name,how", BALANCE_COMPANIONS)
 def test_detailed_balance_sees_a_wrong_acceptance_ratio(monkeypatch, name, how):
-    """About 2 minutes for the ten (bidir and multichain with a dropped ratio: 35-40 s)."""
+    """About 40 s for the ten; the first on glass and on glass4 also build the chains'
+    starts and the reference (bidir and multichain dropped: 8 and 13 s)."""
     tv, (_, kind, weights) = _balance_case(name)
     _wrong_ratio(monkeypatch, name, how)
-    fails(tv._check_balance, name, kind, weights, steps=60, n_chains=4096)
+    fails(
+        tv._check_balance, name, kind, weights, steps=tv.BALANCE_STEPS, n_chains=tv.BALANCE_CHAINS
+    )
