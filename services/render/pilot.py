@@ -212,8 +212,8 @@ def choose(context: Context, scene: CompiledScene, s: RenderSettings,
     """The chosen integrator's settings for the rest of the job, with the report of the
     choice in ``options["auto"]``."""
     names, pruned = candidates(a)
-    by = {n: sorted((p for p in parts if p.piece // PIECES == i), key=lambda p: p.piece)
-          for i, n in enumerate(names)}  # fmt: skip
+    parts = sorted(parts, key=lambda p: p.piece)  # as the farm finished them: any order
+    by = {n: [p for p in parts if p.piece // PIECES == i] for i, n in enumerate(names)}
     excluded: dict[str, str] = {}
     est: dict[str, _Estimate] = {}
     for n, ps in by.items():

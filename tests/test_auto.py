@@ -1,0 +1,161 @@
+"""``--integrator auto`` (issue 18): the pilot's choice is a pure function of the job, it
+prunes what the scene cannot use, and on scenes built so that one candidate is clearly
+best, it picks that one."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import random
+
+import pytest
+from mltfarm.services.jobs import RenderParams
+from mltfarm.services.render import analysis, imageio, kernel, pilot
+from mltfarm.services.render.integrators import mlt_common
+from mltfarm.services.render.scene.compile import compile_scene
+from mltfarm.services.render.scene.model import SceneDescription
+
+from mltfarm.local import render_local, summary_line
+
+ci = pytest.mark.ci
+
+# A diffuse floor lit by a diffuse emitter that fills the half of the sky behind the
+# camera: one bounce, a large light, nothing for light paths or chains to find.
+BIGSKY = {
+    "name": "bigsky", "film": {"width": 64, "height": 48}, "max_depth": 6,
+    "materials": {"white": {"type": "diffuse"}},
+    "shapes": [
+        {"type": "rectangle", "material": "white",
+         "to_world": [[4, 0, 0, 0], [0, 4, 0, 0], [0, 0, -1, 3], [0, 0, 0, 1]]},
+        {"type": "rectangle", "material": "white", "emission": [1, 1, 1],
+         "to_world": [[10, 0, 0, 0], [0, 10, 0, 0], [0, 0, 1, -0.5], [0, 0, 0, 1]]},
+    ],
+}  # fmt: skip
+
+
+def _scene(name: str):
+    if name == "bigsky":
+        return compile_scene(SceneDescription.model_validate(BIGSKY))
+    return kernel.load_job_scene(name)
+
+
+def _pilot(scene, **kw):
+    s = kernel.RenderSettings(integrator=kernel.AUTO, **kw)
+    parts = [kernel.run_pilot(scene, s, j) for j in range(kernel.plan(scene, s).pilot)]
+    return s, parts
+
+
+def _analysis(scene, s):
+    return analysis.of(kernel.context(scene, s))
+
+
+def test_the_pilot_runs_every_candidate_the_analysis_leaves():
+    egg = kernel.load_job_scene("egg")  # a spot light through glass: pt cannot see it
+    s = kernel.RenderSettings(integrator=kernel.AUTO, width=32, height=32)
+    names, pruned = pilot.candidates(_analysis(egg, s))
+    assert "pt" in pruned and names == ["bdpt", "pssmlt", "mmlt", "mlt"]
+    assert kernel.plan(egg, s).pilot == pilot.PIECES * 4
+    rough = kernel.load_job_scene("tests/reference/rough.xml")  # an environment light
+    names, pruned = pilot.candidates(_analysis(rough, s))
+    assert names == ["pt"] and {"bdpt", "mlt"} <= set(pruned)
+
+
+def test_the_choice_is_a_pure_function_of_the_pieces():
+    """The pieces in any order (workers finish as they do) give the same settings, and a
+    piece run again (a retry) gives the same bytes."""
+    scene = kernel.load_job_scene("cornell")
+    s, parts = _pilot(scene, width=32, height=24, spp=4, seed=7)
+    chosen, plan = kernel.choose(scene, s, parts)
+    shuffled = parts[:]
+    random.Random(1).shuffle(shuffled)
+    again, plan2 = kernel.choose(scene, s, shuffled)
+    assert json.dumps(chosen.to_dict(), sort_keys=True) == json.dumps(again.to_dict(),
+                                                                       sort_keys=True)  # fmt: skip
+    assert (plan.n_units, plan.unit_cost) == (plan2.n_units, plan2.unit_cost)
+    p3 = parts[3]
+    assert kernel.run_pilot(scene, s, 3).to_bytes()[: len(p3.to_bytes()) // 2] == (
+        p3.to_bytes()[: len(p3.to_bytes()) // 2]
+    )  # the second half holds the wall seconds, which is only for refitting the weights
+    report = chosen.options["auto"]
+    assert report["chosen"] == chosen.integrator and chosen.integrator in report["candidates"]
+    # without a time budget the job costs what s.spp samples per pixel of pt cost
+    assert report["budget_core_seconds"] == pytest.approx(
+        4 * 32 * 24 * report["candidates"]["pt"]["cost_per_work"], rel=1e-12
+    )
+
+
+@pytest.mark.parametrize(
+    "name,best",
+    [
+        pytest.param("bigsky", {"pt"}, id="diffuse-large-light-pt"),
+        pytest.param("door", {"mlt"}, marks=[pytest.mark.slow, ci], id="door-ajar-mlt"),
+        pytest.param("egg", {"bdpt", "mlt"}, marks=[pytest.mark.slow, ci],
+                     id="spot-through-glass-bdpt-or-mlt"),
+    ],
+)  # fmt: skip
+def test_auto_picks_the_clearly_best_candidate(name, best):
+    """Over seeds, at a 30 s budget: pt on a diffuse scene under a large light (the
+    bidirectional strategies cost more and find nothing new), mlt on the door ajar
+    (measured at equal time, docs/benchmarks/full: mlt 10x better than pt at 60 s), and
+    bdpt or mlt for the spot light through glass (pt is pruned: it cannot see it)."""
+    scene = _scene(name)
+    for seed in (0, 1):
+        s, parts = _pilot(scene, seed=seed, time_budget=30.0)
+        chosen, _ = kernel.choose(scene, s, parts)
+        report = chosen.options["auto"]
+        assert chosen.integrator in best, (seed, report)
+        rel = {n: c["rel_mse"] for n, c in report["candidates"].items()}
+        # the winner by a margin beyond the pilot's own scatter (measured: bigsky pt
+        # 1.11-1.15x ahead of bdpt, door mlt 4.6x ahead of mmlt, egg bdpt 1.3-1.5x)
+        others = [v for n, v in rel.items() if n not in best]
+        assert min(rel[n] for n in best if n in rel) * 1.05 < min(others), report
+
+
+def test_no_specular_surface_never_runs_a_caustic_perturbation():
+    """door has no mirror or glass: auto's mlt gets no caustic or multi-chain
+    perturbation, and a render with its options proposes none (the mlt default does)."""
+    door = kernel.load_job_scene("door")
+    base = kernel.RenderSettings(integrator="mlt", width=36, height=20, mpp=2, chains=256,
+                                 bootstrap=4096, seed=1)  # fmt: skip
+    a = _analysis(door, base)
+    assert not a.specular
+    auto = dataclasses.replace(base, options=pilot.candidate_options("mlt", a, {}))
+
+    def proposed(s):
+        pl = kernel.plan(door, s)
+        parts = [kernel.run_bootstrap(door, s, x, y) for x, y in pl.bootstrap_ranges]
+        norm = kernel.finish_bootstrap(door, s, parts)
+        c = kernel.merge_films([kernel.run_unit(door, s, u, norm)
+                                for u in range(pl.n_units)]).counts  # fmt: skip
+        return c.get("caustic_proposed", 0.0), c.get("multichain_proposed", 0.0)
+
+    assert proposed(auto) == (0.0, 0.0)
+    assert min(proposed(base)) > 0  # the check can fail: the default proposes both
+
+
+def test_point_lights_only_run_separate_direct_lighting():
+    egg = kernel.load_job_scene("egg")  # one spot light
+    s = kernel.RenderSettings(integrator="mmlt", width=32, height=32)
+    a = _analysis(egg, s)
+    assert a.only_delta_lights and not mlt_common.separate_direct(s, egg)
+    for name in ("mmlt", "mlt"):
+        sd = kernel.RenderSettings(integrator=name, width=32, height=32,
+                                   options=pilot.candidate_options(name, a, {}))  # fmt: skip
+        assert mlt_common.separate_direct(sd, egg), name
+
+
+def test_auto_on_the_local_farm_is_bitwise_for_any_worker_count(tmp_path):
+    """One worker or two, the same choice and the same EXR; its metadata and the CLI
+    summary say what was chosen, the candidates' estimates and what was pruned."""
+    p = RenderParams(integrator="auto", spp=2, width=24, height=16, seed=3)
+    src = "tests/reference/glass_mirror.xml"
+    a = render_local(src, p, tmp_path / "a.exr", workers=1)
+    b = render_local(src, p, tmp_path / "b.exr", workers=2)
+    assert a.exr.read_bytes() == b.exr.read_bytes()
+    _, meta = imageio.read_exr(a.exr)
+    report = json.loads(str(meta["auto"]))
+    assert report["chosen"] == meta["integrator"] != "auto"
+    assert set(report["candidates"]) == {"pt", "bdpt", "pssmlt", "mmlt", "mlt"}
+    assert "mlt:caustic" not in report["pruned"]  # glass and a mirror: caustics exist
+    line = summary_line(a)
+    assert line.startswith(f"auto chose {report['chosen']} (estimated relMSE")
