@@ -459,7 +459,7 @@ class Merger:
             if js.dirty and now - js.last_preview >= self.settings.preview_interval_seconds:
                 self.preview(js)
             if now - js.last_ckpt >= self.settings.checkpoint_interval_seconds:
-                self.checkpoint(js)  # written when the tick ends (at most one a tick)
+                self.checkpoint(js)  # waited for: one per interval at most
         n, secs = self.merged - self._flushed[0], self.merge_seconds - self._flushed[1]
         if n:
             self.backend.incr_metrics({"merged_results": n, "merge_seconds": secs})
