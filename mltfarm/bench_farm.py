@@ -219,6 +219,20 @@ def _vm_hwm(pid: int) -> int:
     return 0
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far."""
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def _redis_cpu_seconds(r) -> float:
+    info = r.info("cpu")
+    return float(info["used_cpu_sys"]) + float(info["used_cpu_user"])
+
+
 def _films(a, w: int, h: int) -> list:
     """8 unit films: random floats (the worst case for compression), or real ones (``--films
     pt``: units of a cornell pt render at this resolution, 8 spp)."""
@@ -369,6 +383,7 @@ def bench_merge(a) -> dict:
         clients = [(prod.clone(), RedisBackend(f.url, config=QueueConfig(lease_ms=600_000)))
                    for _ in range(P)]  # fmt: skip
         peak = 0
+        cpu0 = (_cpu_seconds(merger.pid), _redis_cpu_seconds(b.r), time.process_time())
         t0 = time.perf_counter()
         with ThreadPoolExecutor(P) as pool:
             futs = [pool.submit(_produce, pc, bc, st, tickets) for pc, bc in clients]
@@ -384,6 +399,10 @@ def bench_merge(a) -> dict:
             time.sleep(0.05)
         wall = time.perf_counter() - t0
         peak = max(peak, _vm_hwm(merger.pid))
+        cpu1 = (_cpu_seconds(merger.pid), _redis_cpu_seconds(b.r), time.process_time())
+        # CPU per result of each part: what a shared machine's load does not change much
+        cpu_ms = {k: 1e3 * (c1 - c0) / n for k, c0, c1 in
+                  zip(("merger", "redis", "producers"), cpu0, cpu1, strict=True)}  # fmt: skip
         with st.as_file(j.result_exr) as p:
             img, meta = imageio.read_exr(p)
         total = kernel.merge_films([results[0]])
@@ -407,6 +426,7 @@ def bench_merge(a) -> dict:
             "results_per_second_busy": m.get("merged_results", 0) / max(m.get("merge_seconds",
                                                                               0), 1e-9),
             "merger_peak_rss_mb": peak / 2**20, "backlog": a.backlog,
+            "cpu_ms_per_result": cpu_ms, "load_average_1min": os.getloadavg()[0],
             "bitwise_equal_to_canonical_sum": bool(np.array_equal(img.view(np.uint32),
                                                                   expect.view(np.uint32))),
             "merge_units": j.merge_units, "merge_twice": j.merge_twice,
