@@ -225,7 +225,7 @@ def choose(context: Context, scene: CompiledScene, s: RenderSettings,
     w, h, _ = s.resolved(scene)
     pw, ph = pilot_size(scene, s)
     ref = np.mean([e.mean for e in est.values()], axis=0) if est else np.zeros(0)
-    budget = _budget(s, est, w * h, pw * ph)
+    budget = _budget(s, est, w * h)
     table: dict[str, dict[str, float]] = {}
     for n, e in est.items():
         n_boot = _main_bootstrap(s, n)
@@ -270,7 +270,7 @@ def _main_bootstrap(s: RenderSettings, name: str) -> int:
     return s.bootstrap if integrators.get(name).traits.metropolis else 0
 
 
-def _budget(s: RenderSettings, est: dict[str, _Estimate], n_pix: int, n_pilot: int) -> float:
+def _budget(s: RenderSettings, est: dict[str, _Estimate], n_pix: int) -> float:
     """The main run's counted work: the rest of a time budget, or what ``s.spp``
     samples per pixel of the path tracer cost."""
     if s.time_budget:
