@@ -679,8 +679,5 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
     # kernel loaded on its first call in this process, a busy machine): otherwise it can
     # be ~0 or negative, and a rate of 1e12 mutations/s planned a render of hours
     # (test_bench_outputs). Then the long run alone, start-up included, is the rate.
-    if t_k - t_two > 0.25 * t_k:
-        rate = (k - 2) * n / (t_k - t_two)
-    else:
-        rate = k * n / max(t_k, 1e-9)
-    return rate, boot_rate
+    timed = t_k - t_two > 0.25 * t_k
+    return ((k - 2) * n / (t_k - t_two) if timed else k * n / max(t_k, 1e-9)), boot_rate
