@@ -73,8 +73,9 @@ def test_the_choice_is_a_pure_function_of_the_pieces():
                                                                        sort_keys=True)  # fmt: skip
     assert (plan.n_units, plan.unit_cost) == (plan2.n_units, plan2.unit_cost)
     p3 = parts[3]
-    assert kernel.run_pilot(scene, s, 3).to_bytes()[: len(p3.to_bytes()) // 2] == (
-        p3.to_bytes()[: len(p3.to_bytes()) // 2]
+    assert (
+        kernel.run_pilot(scene, s, 3).to_bytes()[: len(p3.to_bytes()) // 2]
+        == (p3.to_bytes()[: len(p3.to_bytes()) // 2])
     )  # the second half holds the wall seconds, which is only for refitting the weights
     report = chosen.options["auto"]
     assert report["chosen"] == chosen.integrator and chosen.integrator in report["candidates"]
