@@ -54,7 +54,10 @@ def test_the_pilot_runs_every_candidate_the_analysis_leaves():
     s = kernel.RenderSettings(integrator=kernel.AUTO, width=32, height=32)
     names, pruned = pilot.candidates(_analysis(egg, s))
     assert "pt" in pruned and names == ["bdpt", "pssmlt", "mmlt", "mlt"]
-    assert kernel.plan(egg, s).pilot == pilot.PIECES * 4
+    # the plan needs no analysis: every integrator has its pieces, a pruned one's are empty
+    assert kernel.plan(egg, s).pilot == pilot.PIECES * 5
+    empty = kernel.run_pilot(egg, s, 0)
+    assert (empty.passes, empty.cost, empty.counts) == (0, 0.0, {"pruned": 1.0})
     rough = kernel.load_job_scene("tests/reference/rough.xml")  # an environment light
     names, pruned = pilot.candidates(_analysis(rough, s))
     assert names == ["pt"] and {"bdpt", "mlt"} <= set(pruned)
@@ -106,8 +109,8 @@ def test_auto_picks_the_clearly_best_candidate(name, best):
         report = chosen.options["auto"]
         assert chosen.integrator in best, (seed, report)
         rel = {n: c["rel_mse"] for n, c in report["candidates"].items()}
-        # the winner by a margin beyond the pilot's own scatter (measured: bigsky pt
-        # 1.11-1.15x ahead of bdpt, door mlt 4.6x ahead of mmlt, egg bdpt 1.3-1.5x)
+        # the winner by a margin beyond the pilot's own scatter (door 30 s, seeds 0-1:
+        # mlt 4.6x ahead of mmlt; glass_mirror 60 s: pt 1.36x ahead of bdpt)
         others = [v for n, v in rel.items() if n not in best]
         assert min(rel[n] for n in best if n in rel) * 1.05 < min(others), report
 

@@ -1,9 +1,10 @@
 """Refit auto's cost weights (:data:`~mltfarm.services.render.pilot.COST_WEIGHTS`).
 
-Runs every pilot piece of ``auto`` on a few scenes, in this process, and fits core-seconds
-per counted item (rays, shaded vertices, mutations, samples, bootstrap samples) by
-non-negative least squares on the pieces' wall times. Prints the fit and, per integrator,
-wall seconds over counted cost with the current and the fitted weights (1.0 is right).
+Runs every pilot piece of ``auto`` on a few scenes, in this process, and fits, per
+integrator, core-seconds per counted item (rays, shaded vertices, mutations, samples,
+bootstrap samples) by non-negative least squares on the pieces' wall times. Prints wall
+seconds over counted cost with the current and the fitted weights (1.0 is right) and the
+fitted ``COST_WEIGHTS``.
 
     python -m mltfarm.services.bench.pilot_cost --scenes cornell door egg pool
 
@@ -17,7 +18,7 @@ import argparse
 from collections import defaultdict
 
 import numpy as np
-from mltfarm.services.render import kernel, pilot
+from mltfarm.services.render import integrators, kernel, pilot
 
 ITEMS = ("rays", "vertices", "mutations", "samples", "bootstrap")
 
@@ -52,28 +53,26 @@ def main(argv: list[str] | None = None) -> int:
         scene = kernel.load_job_scene(name)
         for seed in range(a.seeds):
             s = kernel.RenderSettings(integrator=kernel.AUTO, seed=seed)
-            cands, _ = pilot.candidates(kernel.analysis.of(kernel.context(scene, s)))
             for j in range(kernel.plan(scene, s).pilot):
                 p = kernel.run_pilot(scene, s, j)
-                if p.passes:
+                if p.passes:  # not pruned
                     rows.append(_rows(p))
                     secs.append(p.seconds)
-                    names.append(cands[j // pilot.PIECES])
+                    names.append(integrators.names()[j // pilot.PIECES])
     A, t = np.array(rows), np.array(secs)
-    w = _nnls(A, t)
-    print("| item | current weight | fitted weight |\n|---|---|---|")
-    for k, v in zip(ITEMS, w, strict=True):
-        print(f"| {k} | {pilot.COST_WEIGHTS[k]:.3g} | {v:.3g} |")
-    cur = A @ np.array([pilot.COST_WEIGHTS[k] for k in ITEMS])
-    fit = A @ w
     by: dict[str, list[int]] = defaultdict(list)
     for i, n in enumerate(names):
         by[n].append(i)
-    print("\n| integrator | pieces | seconds / cost (current) | seconds / cost (fitted) |")
-    print("|---|---|---|---|")
+    print("| integrator | pieces | seconds / cost (current) | seconds / cost (fitted) | fit |")
+    print("|---|---|---|---|---|")
+    fitted = {}
     for n, idx in by.items():
-        print(f"| {n} | {len(idx)} | {t[idx].sum() / cur[idx].sum():.2f} | "
-              f"{t[idx].sum() / fit[idx].sum():.2f} |")  # fmt: skip
+        w = _nnls(A[idx], t[idx])
+        fitted[n] = {k: float(f"{v:.3g}") for k, v in zip(ITEMS, w, strict=True)}
+        cur = A[idx] @ np.array([pilot.COST_WEIGHTS[n].get(k, 0.0) for k in ITEMS])
+        print(f"| {n} | {len(idx)} | {t[idx].sum() / cur.sum():.2f} | "
+              f"{t[idx].sum() / (A[idx] @ w).sum():.2f} | {fitted[n]} |")  # fmt: skip
+    print("\nCOST_WEIGHTS =", fitted)
     return 0
 
 

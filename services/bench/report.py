@@ -11,7 +11,7 @@ from typing import Any
 from . import metrics
 
 COLUMNS = [
-    "scene", "integrator", "seed", "budget", "seconds", "mutations_or_samples", "relmse",
+    "scene", "integrator", "chosen", "seed", "budget", "seconds", "mutations_or_samples", "relmse",
     "rmse", "chains", "relmse_corrected", "rmse_corrected", "mean_abs_rel", "flip", "floor_share",
     "width", "height", "spp", "mpp", "bootstrap", "bootstrap_seconds", "probe_seconds",
     "rays", "rays_per_second", "vertices_per_second", "work_per_second", "embree_share",

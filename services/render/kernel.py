@@ -82,9 +82,8 @@ def check_supported(scene: CompiledScene, s: RenderSettings) -> None:
 def plan(scene: CompiledScene, s: RenderSettings) -> Plan:
     """The job's plan; for auto only its pilot (:func:`choose` plans the rest)."""
     check_supported(scene, s)
-    if s.integrator == AUTO:
-        names, _ = pilot.candidates(analysis.of(context(scene, s)))
-        return Plan([], 0, [], pilot=pilot.PIECES * len(names))
+    if s.integrator == AUTO:  # a pruned candidate's pieces are empty (no analysis here)
+        return Plan([], 0, [], pilot=pilot.PIECES * len(integrators.names()))
     return integrators.get(s.integrator).plan(scene, s)
 
 

@@ -47,11 +47,19 @@ MAX_PASSES = 64
 MLT_PASS = {"mpp": 4.0, "bootstrap": 4096, "chains": 512}  # one mini-render of a chain piece
 EPS = 0.01  # relMSE's epsilon, as services/bench/metrics
 MISSING_Z = 4.0  # a candidate this many standard errors darker than the others misses light
-# core-seconds per counted item: the non-negative least-squares fit of 68 pieces' wall
-# times on cornell, door, egg and pool (services/bench/pilot_cost, 2026-12-24, load ~3).
-# Rays carry the cost; mutations and bootstrap samples add nothing the rays don't.
-COST_WEIGHTS = {"rays": 3.45e-7, "vertices": 2.4e-9, "mutations": 0.0, "samples": 1.23e-7,
-                "bootstrap": 0.0}  # fmt: skip
+# core-seconds per counted item and integrator (their rays cost differently: a bdpt ray
+# comes with its connections' shading), the non-negative least-squares fit of each one's
+# pilot pieces on cornell, door, egg and pool (services/bench/pilot_cost, 2026-12-24,
+# load ~1; items not listed weigh 0). One set of weights for all (rays 3.45e-7, samples
+# 1.23e-7) made bdpt look 1.8x cheaper against pt than it ran: 1.21 s per counted second
+# against pt's 0.68, and it chose bdpt on glass_mirror, where pt was 1.3x better.
+COST_WEIGHTS: dict[str, dict[str, float]] = {
+    "pt": {"rays": 0.0, "vertices": 6.46e-08, "samples": 1.48e-06},
+    "bdpt": {"rays": 2.54e-07, "samples": 4.37e-06},
+    "pssmlt": {"rays": 3.83e-07, "mutations": 1.22e-06},
+    "mmlt": {"rays": 4.1e-07},
+    "mlt": {"rays": 4.89e-07},
+}  # fmt: skip
 
 
 # -- what runs -----------------------------------------------------------------------------
@@ -99,20 +107,24 @@ def _seed(seed: int, *key: int) -> int:
 # -- one piece -----------------------------------------------------------------------------
 def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: int,
               a: SceneAnalysis) -> PilotPart:  # fmt: skip
-    """Piece ``piece`` of the pilot: candidate ``piece // PIECES``, rendered in passes
-    (independent mini-renders) until its counted work reaches the target."""
+    """Piece ``piece`` of the pilot: integrator ``piece // PIECES`` of the registry,
+    rendered in passes (independent mini-renders) until its counted work reaches the
+    target; nothing if the analysis pruned it (the plan needs no analysis, so the API
+    that plans a job never builds the scene's BVH)."""
     names, _ = candidates(a)
-    name = names[piece // PIECES]
-    integ = integrators.get(name)
+    name = integrators.names()[piece // PIECES]
     pw, ph = pilot_size(scene, s)
-    target = piece_target(PIECES * len(names), s)
     t0 = time.perf_counter()
     img = np.zeros((ph, pw, 3))
+    if name not in names:
+        return PilotPart(piece, img, 0.0, 0.0, 0.0, 0.0, 0, {"pruned": 1.0})
+    integ = integrators.get(name)
+    target = piece_target(PIECES * len(names), s)
     setup: dict[str, float] = {}
     chain: dict[str, float] = {}
     passes = 0
     b_rel_var = 0.0
-    while passes < MAX_PASSES and (passes == 0 or cost(setup) + cost(chain) < target):
+    while passes < MAX_PASSES and (passes == 0 or cost(setup, name) + cost(chain, name) < target):
         sp = RenderSettings(
             integrator=name, spp=1, seed=_seed(s.seed, piece, passes), max_depth=s.max_depth,
             width=pw, height=ph, p_large=s.p_large,
@@ -129,9 +141,10 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
                 acc[k] = acc.get(k, 0.0) + v
         passes += 1
     work = chain.get("mutations", 0.0) or chain.get("samples", 0.0)
-    fixed = cost(setup) / max(setup.get("bootstrap", 0.0), 1.0)
+    fixed = cost(setup, name) / max(setup.get("bootstrap", 0.0), 1.0)
     counts = {**{f"setup_{k}": v for k, v in setup.items()}, **chain}
-    return PilotPart(piece, img / passes, cost(setup) + cost(chain), cost(chain), work,
+    c_setup, c_chain = cost(setup, name), cost(chain, name)
+    return PilotPart(piece, img / passes, c_setup + c_chain, c_chain, work,
                      fixed, passes, counts, b_rel_var / passes,
                      time.perf_counter() - t0)  # fmt: skip
 
@@ -140,9 +153,9 @@ def _pass_work(integ: integrators.Integrator) -> dict[str, Any]:
     return dict(MLT_PASS) if integ.traits.metropolis else {}
 
 
-def cost(counts: dict[str, float]) -> float:
-    """Counted work in estimated core-seconds."""
-    return float(sum(w * counts.get(k, 0.0) for k, w in COST_WEIGHTS.items()))
+def cost(counts: dict[str, float], name: str) -> float:
+    """Counted work of integrator ``name`` in estimated core-seconds."""
+    return float(sum(w * counts.get(k, 0.0) for k, w in COST_WEIGHTS[name].items()))
 
 
 def _one_pass(ctx: SceneContext, scene: CompiledScene, s: RenderSettings,
@@ -213,7 +226,8 @@ def choose(context: Context, scene: CompiledScene, s: RenderSettings,
     choice in ``options["auto"]``."""
     names, pruned = candidates(a)
     parts = sorted(parts, key=lambda p: p.piece)  # as the farm finished them: any order
-    by = {n: [p for p in parts if p.piece // PIECES == i] for i, n in enumerate(names)}
+    index = {n: i for i, n in enumerate(integrators.names())}
+    by = {n: [p for p in parts if p.piece // PIECES == index[n]] for n in names}
     excluded: dict[str, str] = {}
     est: dict[str, _Estimate] = {}
     for n, ps in by.items():
@@ -242,7 +256,7 @@ def choose(context: Context, scene: CompiledScene, s: RenderSettings,
     chosen = min(table, key=lambda n: table[n]["rel_mse"]) if table else "pt"
     report = {"chosen": chosen, "candidates": table, "pruned": pruned, "excluded": excluded,
               "budget_core_seconds": budget,
-              "pilot": {"pieces": len(parts), "resolution": [pw, ph],
+              "pilot": {"pieces": sum(p.passes > 0 for p in parts), "resolution": [pw, ph],
                         "cost_core_seconds": float(sum(p.cost for p in parts))}}  # fmt: skip
     return _chosen_settings(scene, s, chosen, a, est.get(chosen), budget, report)
 
@@ -276,7 +290,7 @@ def _budget(s: RenderSettings, est: dict[str, _Estimate], n_pix: int) -> float:
     if s.time_budget:
         return (1.0 - PILOT_SHARE) * s.time_budget * NOMINAL_WORKERS
     pt = est.get("pt")
-    per_sample = pt.per_work if pt is not None else COST_WEIGHTS["rays"] * 4
+    per_sample = pt.per_work if pt is not None else COST_WEIGHTS["pt"]["rays"] * 4
     return float(s.spp * n_pix * per_sample)
 
 
@@ -292,7 +306,7 @@ def _chosen_settings(scene: CompiledScene, s: RenderSettings, name: str, a: Scen
     if s.time_budget:
         return integ.for_time_budget(scene, base)
     w, h, _ = s.resolved(scene)
-    per = e.per_work if e is not None else COST_WEIGHTS["rays"] * 4
+    per = e.per_work if e is not None else COST_WEIGHTS["pt"]["rays"] * 4
     room = max(budget - (e.fixed if e else 0.0) * _main_bootstrap(s, name), 0.0)
     amount = room / max(per, 1e-300) / (w * h)
     if integ.traits.metropolis:

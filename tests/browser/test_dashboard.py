@@ -300,3 +300,24 @@ def test_farm_components_show_where_the_api_reports_them(new_page, farm):
     assert "7 (5 recently)" in row.inner_text() and "killed by SIGKILL" in row.inner_text()
     page.locator("#health", has_text="crash-looping").wait_for()
     assert "farm-up-1/worker crash-looping" in page.inner_text("#health")
+
+
+def test_an_auto_job_shows_what_it_chose_and_why(new_page, farm):
+    """The job view's Auto panel: the chosen integrator first, the candidates ranked by
+    their estimated relMSE as the API reports them, and what the analysis pruned."""
+    job = farm.submit(scene="cornell", integrator="auto", spp=2, width=32, height=24)
+    done = farm.wait_job(job["id"], {"done", "failed"}, timeout=180)
+    assert done["state"] == "done", done
+    auto = done["auto"]
+    page = new_page()
+    page.goto(farm.api + "/ui/" + POLL + f"#/job/{job['id']}")
+    panel = page.locator("#job-auto")
+    panel.wait_for(state="visible")
+    assert page.inner_text("#auto-chosen") == f"Chose {auto['chosen']}"
+    names = page.eval_on_selector_all("#auto-table tbody tr td:first-child",
+                                      "r => r.map(x => x.textContent)")  # fmt: skip
+    ranked = sorted(auto["candidates"], key=lambda n: auto["candidates"][n]["rel_mse"])
+    assert names == ranked and names[0] == auto["chosen"] == done["settings"]["integrator"]
+    pruned = page.inner_text("#auto-pruned")
+    assert all(k in pruned for k in auto["pruned"])  # cornell: no mirror or glass
+    assert "mlt:caustic" in auto["pruned"] and "auto" not in page.inner_text("#settings-table")
