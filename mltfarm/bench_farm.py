@@ -25,7 +25,9 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -217,6 +219,20 @@ def _vm_hwm(pid: int) -> int:
     return 0
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far."""
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
+def _redis_cpu_seconds(r) -> float:
+    info = r.info("cpu")
+    return float(info["used_cpu_sys"]) + float(info["used_cpu_user"])
+
+
 def _films(a, w: int, h: int) -> list:
     """8 unit films: random floats (the worst case for compression), or real ones (``--films
     pt``: units of a cornell pt render at this resolution, 8 spp)."""
@@ -237,18 +253,29 @@ class _Producer:
     """Puts a unit's result where a worker would, without the worker's traffic: a hard link
     (file store) or a server-side COPY (Redis store) of one of 8 prepared results."""
 
-    def __init__(self, st, job_id: str, blobs: list[bytes]) -> None:
-        self.st, self.job_id = st, job_id
+    def __init__(self, st, job_id: str, src: list[str]) -> None:
+        self.st, self.job_id, self.src = st, job_id, src
         self.redis = st.root is None
-        self.src = [st.write_bytes(f"jobs/{job_id}/bench/blob{k}.bin", d)
-                    for k, d in enumerate(blobs)]  # fmt: skip
+
+    @classmethod
+    def prepare(cls, st, job_id: str, blobs: list[bytes]) -> _Producer:
+        src = [st.write_bytes(f"jobs/{job_id}/bench/blob{k}.bin", d) for k, d in enumerate(blobs)]
+        return cls(st, job_id, src)
+
+    def clone(self) -> _Producer:
+        """One for another thread: its own store client (its own connections)."""
+        from mltfarm.services.storage import Storage
+
+        return _Producer(Storage.from_spec(self.st.spec()), self.job_id, self.src)
 
     def put(self, k: int, rel: str) -> None:
         src = self.src[k % len(self.src)]
         if self.redis:
             b = self.st.blobs
-            b.r.copy(b.key(src), b.key(rel))
-            b.r.sadd(b.index(rel), rel)
+            p = b.r.pipeline(transaction=False)  # one round trip, as a worker's write
+            p.copy(b.key(src), b.key(rel))
+            p.sadd(b.index(rel), rel)
+            p.execute()
         else:
             dst = self.st.path(rel)
             dst.parent.mkdir(parents=True, exist_ok=True)
@@ -269,6 +296,43 @@ class _Producer:
         b = self.st.blobs
         h = b.r.hgetall(b.key(self.src[0]))
         return sum(len(v) for k, v in h.items() if k != b"meta")
+
+
+class _Tickets:
+    """Hands the results out in arrival order to the producer threads, each once the
+    backlog has room. Checked before a result is taken, never while one is held: a
+    thread held with the result the merger needs next would stall the farm (the others
+    fill the backlog with results the merger cannot fold yet)."""
+
+    def __init__(self, tasks: list, backlog: int) -> None:
+        self.tasks, self.backlog = iter(tasks), backlog
+        self.lock = threading.Lock()
+        self.held = 0.0  # seconds the next result waited for room in the backlog
+
+    def take(self, prod: _Producer):
+        with self.lock:
+            if prod.waiting() > self.backlog:
+                t0 = time.perf_counter()
+                while prod.waiting() > self.backlog:
+                    time.sleep(0.002)
+                self.held += time.perf_counter() - t0
+            return next(self.tasks, None)
+
+
+def _produce(prod: _Producer, backend, st, tickets: _Tickets) -> None:
+    """One producer thread (a share of the farm's workers): put each result it is handed,
+    then complete its task."""
+    while (t := tickets.take(prod)) is not None:
+        rel = st.task_result_rel(t.job_id, t.tid, t.attempt)
+        prod.put(t.index, rel)
+        backend.complete(t, rel, {"samples": 1.0}, 0.01)
+
+
+def _job(backend, job_id: str):
+    j = backend.get_job(job_id)
+    if j is None:
+        raise RuntimeError(f"job {job_id} vanished")
+    return j
 
 
 def bench_merge(a) -> dict:
@@ -300,7 +364,7 @@ def bench_merge(a) -> dict:
         b.transition(job.id, (JobState.QUEUED,), JobState.RENDERING, {"started_at": time.time()})
         b.enqueue(job.id, "u", list(range(n)), [1.0] * n)
         results = [kernel.UnitResult(film=fl, counts={"samples": 1.0}) for fl in films]
-        prod = _Producer(st, job.id, [r.to_bytes() for r in results])
+        prod = _Producer.prepare(st, job.id, [r.to_bytes() for r in results])
         merger = f.start("merger")
         time.sleep(2.0)
         claimed: list[ClaimedTask] = []
@@ -312,25 +376,33 @@ def bench_merge(a) -> dict:
             win = order[i : i + 32]
             random.Random(i).shuffle(win)
             order[i : i + 32] = win
+        # the producers stand for many workers: threads with their own connections, each
+        # taking the next result in arrival order
+        P = max(1, a.producers)
+        tickets = _Tickets([by_index[i] for i in order], a.backlog)
+        clients = [(prod.clone(), RedisBackend(f.url, config=QueueConfig(lease_ms=600_000)))
+                   for _ in range(P)]  # fmt: skip
         peak = 0
+        cpu0 = (_cpu_seconds(merger.pid), _redis_cpu_seconds(b.r), time.process_time())
         t0 = time.perf_counter()
-        for k, i in enumerate(order):
-            while prod.waiting() > a.backlog:
+        with ThreadPoolExecutor(P) as pool:
+            futs = [pool.submit(_produce, pc, bc, st, tickets) for pc, bc in clients]
+            while not all(fu.done() for fu in futs):
                 peak = max(peak, _vm_hwm(merger.pid))
-                time.sleep(0.005)
-            t = by_index[i]
-            rel = st.task_result_rel(job.id, t.tid, t.attempt)
-            prod.put(i, rel)
-            b.complete(t, rel, {"samples": 1.0}, 0.01)
-            if k % 50 == 0:
-                peak = max(peak, _vm_hwm(merger.pid))
+                time.sleep(0.05)
+            for fu in futs:
+                fu.result()
         produced = time.perf_counter() - t0
         b.transition(job.id, (JobState.RENDERING,), JobState.MERGING)
-        while (j := b.get_job(job.id)).state not in ("done", "failed"):
+        while (j := _job(b, job.id)).state not in ("done", "failed"):
             peak = max(peak, _vm_hwm(merger.pid))
             time.sleep(0.05)
         wall = time.perf_counter() - t0
         peak = max(peak, _vm_hwm(merger.pid))
+        cpu1 = (_cpu_seconds(merger.pid), _redis_cpu_seconds(b.r), time.process_time())
+        # CPU per result of each part: what a shared machine's load does not change much
+        cpu_ms = {k: 1e3 * (c1 - c0) / n for k, c0, c1 in
+                  zip(("merger", "redis", "producers"), cpu0, cpu1, strict=True)}  # fmt: skip
         with st.as_file(j.result_exr) as p:
             img, meta = imageio.read_exr(p)
         total = kernel.merge_films([results[0]])
@@ -346,10 +418,15 @@ def bench_merge(a) -> dict:
             "film_bytes_float64": raw, "bytes_per_film_stored": stored,
             "network_bytes_per_film": stored if a.store == "redis" else raw,
             "ratio": stored / raw, "wall_seconds": wall, "producer_seconds": produced,
+            # the producers' rate while the backlog had room: if it is not well above the
+            # wall rate, the bench measured its producers rather than the merger
+            "producers": P, "producer_held_fraction": tickets.held / produced,
+            "producer_results_per_second_unheld": n / max(produced - tickets.held, 1e-9),
             "results_per_second_wall": n / wall,
             "results_per_second_busy": m.get("merged_results", 0) / max(m.get("merge_seconds",
                                                                               0), 1e-9),
             "merger_peak_rss_mb": peak / 2**20, "backlog": a.backlog,
+            "cpu_ms_per_result": cpu_ms, "load_average_1min": os.getloadavg()[0],
             "bitwise_equal_to_canonical_sum": bool(np.array_equal(img.view(np.uint32),
                                                                   expect.view(np.uint32))),
             "merge_units": j.merge_units, "merge_twice": j.merge_twice,
@@ -415,6 +492,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=None)
     ap.add_argument("--results", type=int, default=2000)
     ap.add_argument("--backlog", type=int, default=64, help="max unit results waiting (merge)")
+    ap.add_argument("--producers", type=int, default=4,
+                    help="merge: threads putting results (standing for the workers)")  # fmt: skip
     ap.add_argument("--store", choices=["file", "redis"], default="file", help="result store")
     ap.add_argument(
         "--films",

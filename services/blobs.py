@@ -16,6 +16,7 @@ import os
 import secrets
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -33,6 +34,9 @@ blosc2.set_releasegil(True)
 # the recv calls and parser feeds per chunk).
 READ_SIZE = 1 << 20
 RAW_SUFFIXES = (".exr", ".png")  # already compressed
+# A reading thread keeps its receive buffer (see _read_bulk_strings) up to this size; a
+# larger value (a big scene) gets a buffer of its own, freed with it.
+KEEP_RX_BYTES = 64 << 20
 
 
 class BlobMissingError(FileNotFoundError):
@@ -149,7 +153,7 @@ def _tag(name: str) -> str:
     return name
 
 
-def compress(data: bytes | memoryview) -> list[bytes]:
+def compress(data: bytes | bytearray | memoryview) -> list[bytes]:
     view = memoryview(data)
     return [
         blosc2.compress2(
@@ -163,14 +167,98 @@ def compress(data: bytes | memoryview) -> list[bytes]:
     ] or [b""]
 
 
-def decompress(chunks: list[bytes], size: int) -> bytearray:
-    out = bytearray(size)
+def _uninitialized_bytearray() -> Any:
+    """``bytearray(n)`` without zeroing it (CPython's C API; elsewhere zeroed): every byte
+    of a decoded value is written anyway, and zeroing a film was 7 % of the merger's CPU."""
+    try:
+        import ctypes
+
+        make = ctypes.pythonapi.PyByteArray_FromStringAndSize
+        make.restype, make.argtypes = ctypes.py_object, [ctypes.c_void_p, ctypes.c_ssize_t]
+        return lambda n: make(None, n)
+    except (AttributeError, OSError):
+        return bytearray
+
+
+_new_bytearray = _uninitialized_bytearray()
+
+
+def decompress(chunks: list[bytes] | list[memoryview], size: int) -> bytearray:
+    if len(chunks) != max(1, -(-size // CHUNK)):
+        raise ValueError(f"{len(chunks)} chunks for {size} bytes")
+    if size == 0:
+        return bytearray()
+    out = _new_bytearray(size)
     view = memoryview(out)
     for i, c in enumerate(chunks):
-        if c:
-            n = min(CHUNK, size - i * CHUNK)
-            blosc2.decompress2(c, dst=view[i * CHUNK : i * CHUNK + n])
+        n = min(CHUNK, size - i * CHUNK)
+        if blosc2.get_cbuffer_sizes(c)[0] != n:  # so that no byte of `out` is left unwritten
+            raise ValueError(f"chunk {i} does not hold {n} bytes")
+        blosc2.decompress2(c, dst=view[i * CHUNK : i * CHUNK + n])
     return out
+
+
+class _Rx:
+    """A thread's receive buffer for :func:`_read_bulk_strings`."""
+
+    def __init__(self, size: int = 1 << 20) -> None:
+        self.buf = bytearray(size)
+        self.mv = memoryview(self.buf)
+
+
+def _read_bulk_strings(sock: Any, rx: _Rx) -> list[memoryview]:
+    """One RESP reply that is an array (or RESP3 map) of bulk strings, read from ``sock``
+    straight into ``rx``'s buffer: the strings are views of it, valid until the thread's
+    next read. (redis-py's parser copies each value twice more, into its reader and then
+    into a bytes object: for a film, a third of the merger's cost of reading it.)"""
+    import redis
+
+    buf, mv = rx.buf, rx.mv
+    filled = pos = 0
+
+    def fill(end: int) -> None:  # receive until buf[:end] is filled
+        nonlocal buf, mv, filled
+        if end > len(buf):
+            new = bytearray(max(end, 2 * len(buf)))
+            nmv = memoryview(new)
+            nmv[:filled] = mv[:filled]
+            buf, mv = new, nmv
+        while filled < end:
+            n = sock.recv_into(mv[filled:])
+            if not n:
+                raise redis.ConnectionError("the server closed the connection")
+            filled += n
+
+    def line() -> bytes:
+        nonlocal pos
+        while (i := buf.find(b"\r\n", pos, filled)) < 0:
+            fill(filled + 1)
+        out = bytes(mv[pos:i])
+        pos = i + 2
+        return out
+
+    head = line()
+    if head[:1] == b"-":
+        raise redis.ResponseError(head[1:].decode(errors="replace"))
+    if head[:1] not in (b"*", b"%"):
+        raise redis.InvalidResponse(f"not an array reply: {head[:40]!r}")
+    n = max(0, int(head[1:])) * (2 if head[:1] == b"%" else 1)
+    spans = []
+    for _ in range(n):
+        h = line()
+        if h[:1] != b"$":
+            raise redis.InvalidResponse(f"not a bulk string: {h[:40]!r}")
+        size = int(h[1:])
+        fill(pos + size + 2)
+        if mv[pos + size : pos + size + 2] != b"\r\n":
+            raise redis.InvalidResponse("a bulk string without its terminator")
+        spans.append((pos, size))
+        pos += size + 2
+    if filled != pos:  # more than this reply: the connection is out of step
+        raise redis.InvalidResponse("bytes after the reply")
+    if len(buf) <= KEEP_RX_BYTES:
+        rx.buf, rx.mv = buf, mv
+    return [mv[a : a + k] for a, k in spans]
 
 
 TMP_TTL_SECONDS = 3600
@@ -190,6 +278,7 @@ class RedisBlobs:
         self.url, self.ns, self.cluster = url, namespace, cluster
         self._r: Any = None
         self._commit: Any = None
+        self._tls = threading.local()  # each thread's receive buffer
 
     @property
     def r(self) -> Any:
@@ -226,11 +315,48 @@ class RedisBlobs:
     def get(self, name: str) -> bytes:
         return self.get_stamped(name)[0]
 
+    def _hgetall_raw(self, key: str) -> dict[bytes, memoryview] | None:
+        """HGETALL ``key``, read into this thread's receive buffer (the values are views
+        of it, valid until the thread's next read). None if that failed: the client's
+        own path then retries, follows cluster redirects and raises its errors."""
+        import redis
+
+        try:
+            r = self.r
+            if isinstance(r, redis.RedisCluster):
+                pool = r.get_redis_connection(r.get_node_from_key(key)).connection_pool
+            else:
+                pool = r.connection_pool
+            conn = pool.get_connection()
+        except (redis.RedisError, OSError, AttributeError):
+            return None
+        try:
+            conn.send_command("HGETALL", key)
+            sock = getattr(conn, "_sock", None)
+            if sock is None:
+                raise redis.ConnectionError("no socket")
+            rx = getattr(self._tls, "rx", None)
+            if rx is None:
+                rx = self._tls.rx = _Rx()
+            vals = _read_bulk_strings(sock, rx)
+        except (redis.RedisError, OSError):
+            conn.disconnect()  # mid-reply or out of step: never reuse it
+            return None
+        except BaseException:
+            conn.disconnect()
+            raise
+        finally:
+            pool.release(conn)
+        return {bytes(vals[i]): vals[i + 1] for i in range(0, len(vals) - 1, 2)}
+
     def get_stamped(self, name: str) -> tuple[bytes, str]:
-        h = self.r.hgetall(self.key(name))  # one read: the rename makes it all one version
+        # one read: the rename makes it all one version
+        h: dict[bytes, Any] | None = self._hgetall_raw(self.key(name))
+        if h is None:
+            h = self.r.hgetall(self.key(name))
         if not h or b"meta" not in h:
             raise BlobMissingError(name)
-        meta = json.loads(h[b"meta"])
+        meta = json.loads(bytes(h[b"meta"]))
         chunks = [h[str(i).encode()] for i in range(int(meta["chunks"]))]
         if meta["codec"] == "raw":
             return b"".join(chunks), meta["stamp"]

@@ -27,6 +27,7 @@ import socket
 import struct
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -69,6 +70,8 @@ class JobMerge:
     # merger's own count of units lost (0) and folded twice (> 1)
     folds: Any = None
     duplicates: int = 0
+    # the checkpoint being written in the background, and the k it covers (see _settle)
+    ckpt_task: tuple[Future, int] | None = None
 
 
 class Merger:
@@ -87,10 +90,21 @@ class Merger:
         self.merge_seconds = 0.0
         self.duplicates = 0
         self._flushed = (0, 0.0)
-        self.prefetch = Prefetcher(self._read)
+        # three readers, four results ahead: with two, the fold waited on them ~65 % of
+        # its time on a busy 2-core machine (the reads wait on Redis, which is shared)
+        self.prefetch = Prefetcher(self._read, depth=4, threads=3)
+        # one writer: checkpoints are written (and the results they cover deleted) while
+        # the fold goes on; each job has at most one in flight
+        self._ckpt_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="merge-ckpt")
 
     def _drop(self, job_id: str | None) -> None:
         """Forget a job's merge state (None: every job's); it is rebuilt from the store."""
+        gone = list(self.jobs.values()) if job_id is None else \
+            [self.jobs[job_id]] if job_id in self.jobs else []  # fmt: skip
+        for js in gone:
+            # its checkpoint in flight ends first: a rebuilt state must not read the old
+            # checkpoint while the results the new one covers are being deleted
+            self._settle(js, quiet=True)
         if job_id is None:
             self.jobs.clear()
         else:
@@ -176,13 +190,18 @@ class Merger:
         js.seen = set(range(js.prefix_k))
 
     # -- merging ----------------------------------------------------------------------------------
-    def _add(self, js: JobMerge, idx: int, path: str | None = None) -> None:
+    def _add(self, js: JobMerge, idx: int, path: str | None = None, defer: bool = False
+             ) -> None:  # fmt: skip
+        """Take result ``idx`` (once). ``defer``: with the Redis store, only note it (and
+        start reading it if it is next): the caller folds with :meth:`_catch_up` once it
+        has noted a whole batch of events, so that the read-ahead sees every result that
+        arrived, not only those noted before the next one's turn came."""
         if idx in js.seen:
             self.duplicates += 1
             js.duplicates += 1
             return
         t0 = time.perf_counter()
-        if idx != js.prefix_k and self.storage.root is None:
+        if self.storage.root is None and (defer or idx != js.prefix_k):
             # Redis store: an early result waits there, and is read once, at its turn
             # (constant merger memory; a cache would only hold what was read twice)
             js.seen.add(idx)
@@ -233,6 +252,26 @@ class Merger:
             if r is None:
                 return
             self._fold_unit(js, js.prefix_k, r)
+            del r  # its film is not held through the checkpoint
+            if self._checkpoint_due(js):  # as folds go: a batch may fold a hundred
+                self.checkpoint(js, wait=False)
+
+    def _catch_up(self, pending: dict[str, JobMerge]) -> None:
+        """Fold what the deferred adds of ``pending``'s jobs made foldable."""
+        for job_id, js in list(pending.items()):
+            pending.pop(job_id)
+            if self.jobs.get(job_id) is not js:
+                continue  # dropped meanwhile
+            t0 = time.perf_counter()
+            try:
+                self._ahead(js)
+                self._advance(js)
+            except TRANSIENT:
+                raise
+            except Exception:
+                log.exception("merger: folding job %s failed", job_id)
+                self._drop(job_id)  # rebuilt from the store next time
+            self.merge_seconds += time.perf_counter() - t0
 
     def _ahead(self, js: JobMerge, start: int | None = None) -> None:
         """Start reading the next results the fold will need (seen, not yet in memory)."""
@@ -241,19 +280,52 @@ class Merger:
             if i in js.seen and i not in js.cache:
                 self.prefetch.want(js.job_id, i, js.paths.get(i) or None)
 
-    def checkpoint(self, js: JobMerge) -> None:
+    def checkpoint(self, js: JobMerge, wait: bool = True) -> None:
+        """Write the prefix sum (units ``0..k-1``), then delete the results it covers.
+        ``wait=False``: in the background, from a copy of the prefix (the fold goes on;
+        a checkpoint was ~40 % of the folding thread's time with the Redis store). Until
+        :meth:`_settle` sees it written, ``ckpt_k`` stays at the last one written."""
+        self._settle(js)
         if js.prefix is None or js.prefix_k == js.ckpt_k:
             return
-        head = _HDR.pack(_MAGIC, js.prefix_k, len(js.folds)) + js.folds.tobytes()
-        data = head + js.prefix.to_bytes()
-        self.storage.write_bytes(self.storage.checkpoint_rel(js.job_id), data, fsync=True)
+        k = js.prefix_k
+        head = _HDR.pack(_MAGIC, k, len(js.folds)) + js.folds.tobytes()
+        prefix = js.prefix
+        if not wait:
+            prefix = type(prefix)(film=prefix.film.copy(), counts=dict(prefix.counts))
+        doomed: list[str] = []
         if not self.settings.keep_unit_results:
-            tids = [f"u{i}" for i in range(js.ckpt_k, js.prefix_k)]
-            infos = self.backend.task_infos(js.job_id, tids)
-            self.storage.delete_many([t.get("result", "") for t in infos])
-        js.ckpt_k = js.prefix_k
+            infos = self.backend.task_infos(js.job_id, [f"u{i}" for i in range(js.ckpt_k, k)])
+            doomed = [t.get("result", "") for t in infos]
+        fut = self._ckpt_pool.submit(self._write_checkpoint, js.job_id, head, prefix, doomed)
+        js.ckpt_task = (fut, k)
         js.unsaved_bytes = 0
         js.last_ckpt = time.monotonic()
+        if wait:
+            self._settle(js)
+
+    def _write_checkpoint(self, job_id: str, head: bytes, prefix: Any, doomed: list[str]
+                          ) -> None:  # fmt: skip
+        data = head + prefix.to_bytes()
+        self.storage.write_bytes(self.storage.checkpoint_rel(job_id), data, fsync=True)
+        self.storage.delete_many(doomed)  # only once the checkpoint that covers them is in
+
+    def _settle(self, js: JobMerge, quiet: bool = False) -> None:
+        """Wait for ``js``'s checkpoint in flight; once it is written, the units it covers
+        are checkpointed. A failed one is raised (``quiet``: logged); the next checkpoint
+        covers its units again."""
+        if js.ckpt_task is None:
+            return
+        fut, k = js.ckpt_task
+        js.ckpt_task = None
+        try:
+            fut.result()
+        except Exception:
+            if not quiet:
+                raise
+            log.exception("job %s: checkpoint of units 0..%d failed", js.job_id, k - 1)
+            return
+        js.ckpt_k = max(js.ckpt_k, k)
 
     def _checkpoint_due(self, js: JobMerge) -> bool:
         """Enough folded results wait in the store for a checkpoint to free them (and at
@@ -300,6 +372,7 @@ class Merger:
         js = self.state(job_id)
         if js is None:
             return False
+        self._settle(js)  # no checkpoint is written after the cleanup below
         done = self.backend.done_indices(job_id, "u")
         for i in done:
             self._add(js, i)
@@ -352,18 +425,21 @@ class Merger:
         }
 
     # -- loop -------------------------------------------------------------------------------------
-    def handle(self, ev: dict[str, str]) -> None:
+    def handle(self, ev: dict[str, str], defer: bool = False) -> JobMerge | None:
+        """One event; for a unit result, the job's merge state (``defer``: see _add)."""
         typ, job_id = ev.get("type"), ev.get("job", "")
         if typ == "task_done" and ev.get("kind") == "u":
             js = self.state(job_id)
             if js is not None:
-                self._add(js, int(ev["index"]), ev.get("result") or None)
+                self._add(js, int(ev["index"]), ev.get("result") or None, defer)
+            return js
         elif typ == "state" and ev.get("state") == JobState.MERGING:
             self.finalize(job_id)
         elif typ in ("canceled", "deleted") or (
             typ == "state" and ev.get("state") in (JobState.FAILED, JobState.CANCELED)
         ):
             self._drop(job_id)
+        return None
 
     def tick(self) -> None:
         active = set(self.backend.active_job_ids())
@@ -383,7 +459,7 @@ class Merger:
             if js.dirty and now - js.last_preview >= self.settings.preview_interval_seconds:
                 self.preview(js)
             if now - js.last_ckpt >= self.settings.checkpoint_interval_seconds:
-                self.checkpoint(js)
+                self.checkpoint(js)  # waited for: one per interval at most
         n, secs = self.merged - self._flushed[0], self.merge_seconds - self._flushed[1]
         if n:
             self.backend.incr_metrics({"merged_results": n, "merge_seconds": secs})
@@ -391,18 +467,28 @@ class Merger:
 
     def step(self, block_ms: int) -> int:
         events = self.backend.read_events("merger", self.consumer, 100, block_ms)
+        pending: dict[str, JobMerge] = {}  # jobs with results noted and not yet folded
         for _, ev in events:
             try:
-                self.handle(ev)
+                unit = ev.get("type") == "task_done" and ev.get("kind") == "u"
+                if not unit:
+                    self._catch_up(pending)  # in event order: fold before what follows
+                js = self.handle(ev, defer=unit)
+                if unit and js is not None:
+                    pending[js.job_id] = js
             except TRANSIENT:
                 raise
             except Exception:
                 log.exception("merger: event %s failed", ev)
+                pending.pop(ev.get("job", ""), None)
                 self._drop(ev.get("job", ""))  # rebuilt from the store next time
+        self._catch_up(pending)
         self.backend.ack_events("merger", [eid for eid, _ in events])
         for js in list(self.jobs.values()):
+            if not events:
+                self._settle(js)  # idle: the checkpoints in flight are written by now
             if self._checkpoint_due(js):
-                self.checkpoint(js)
+                self.checkpoint(js, wait=False)
         return len(events)
 
     def run(self, stop: threading.Event) -> None:

@@ -1,6 +1,7 @@
 """Reads the merger's next unit results in background threads, so fetching and decoding
 (network, decompression: both release the GIL) overlap the fold. Bounded: at most
-``depth`` results are held, whatever the job's size."""
+``depth`` results are held (and each reading thread keeps one receive buffer, see
+:mod:`.blobs`), whatever the job's size."""
 
 from __future__ import annotations
 
@@ -13,9 +14,10 @@ Key = tuple[str, int]  # (job id, unit index)
 
 
 class Prefetcher:
-    def __init__(self, load: Callable[[str, int, str | None], Any], depth: int = 3) -> None:
+    def __init__(self, load: Callable[[str, int, str | None], Any], depth: int = 3,
+                 threads: int = 2) -> None:  # fmt: skip
         self.load, self.depth = load, depth
-        self.pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="merge-fetch")
+        self.pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="merge-fetch")
         self.pending: dict[Key, Future] = {}
 
     def want(self, job_id: str, idx: int, path: str | None) -> None:

@@ -140,7 +140,8 @@ class UnitResult(Record):
         counts = {str(k): float(v) for k, v in self.counts.items()}
         head = json.dumps({"shape": film.shape, "dtype": film.dtype.str, "counts": counts})
         raw = head.encode() + b" " * (-(16 + len(head.encode())) % 8)
-        return b"".join([_RESULT_MAGIC, len(raw).to_bytes(8, "little"), raw, film.tobytes()])
+        # the film's buffer itself, not film.tobytes(): the film is copied once, not twice
+        return b"".join([_RESULT_MAGIC, len(raw).to_bytes(8, "little"), raw, film.data])
 
     @classmethod
     def from_bytes(cls, data: bytes) -> UnitResult:

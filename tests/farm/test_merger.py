@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import uuid
 
 import numpy as np
 import pytest
@@ -15,17 +16,28 @@ from mltfarm.services.storage import Storage
 
 from tests.farm import fake_kernel as fk
 
+from .conftest import SHARED_REDIS, redis_available
 
-@pytest.fixture
-def farm(tmp_path):
+
+@pytest.fixture(params=["file", "redis"])
+def farm(tmp_path, request):
+    """A job on the in-memory state store, its results in a folder or in Redis (where the
+    merger leaves early results until their turn and reads ahead)."""
+    if request.param == "redis" and not redis_available():
+        pytest.skip("no Redis at " + SHARED_REDIS)
     fs = FarmSettings(
         storage_dir=tmp_path / "store",
         kernel_module="tests.farm.fake_kernel",
         preview_interval_seconds=0,
         checkpoint_interval_seconds=0,
+        result_store=request.param,
+        redis_url=SHARED_REDIS,
+        namespace=f"mltfarm-test-{uuid.uuid4().hex[:8]}",
     )
     b = MemoryBackend(QueueConfig())
-    st = Storage(fs.storage_dir)
+    st = Storage.from_settings(fs)
+    if request.param == "redis":
+        request.addfinalizer(lambda: _drop_namespace(st, fs.namespace))
     scene = fk.load_job_scene("tiny")
     st.save_scene(scene)
     params = RenderParams(integrator="pt", spp=32)
@@ -35,6 +47,27 @@ def farm(tmp_path):
     b.transition(job.id, (JobState.QUEUED,), JobState.RENDERING)
     b.enqueue(job.id, "u", list(range(job.n_units)), [1.0] * job.n_units)
     return fs, b, st, scene, s, job
+
+
+def _drop_namespace(st, ns: str) -> None:
+    r = st.blobs.r
+    keys = list(r.scan_iter(f"{ns}:*", count=1000))
+    if keys:
+        r.delete(*keys)
+
+
+def _read_exr(st, rel):
+    with st.as_file(rel) as p:
+        return fk._farm_imageio.read_exr(str(p))
+
+
+def _units_left(st, job_id: str) -> list[str]:
+    if st.root is not None:
+        d = st.path(f"jobs/{job_id}/units")
+        return sorted(p.name for p in d.iterdir()) if d.exists() else []
+    b = st.blobs
+    names = [n.decode() for n in b.r.smembers(b.index(f"jobs/{job_id}/units/"))]
+    return sorted(n for n in names if n.startswith(f"jobs/{job_id}/units/"))
 
 
 def _run(b, st, scene, s, job, order):
@@ -78,10 +111,10 @@ def test_out_of_order_results_fold_in_canonical_order(farm):
     _pump(m, b)
     j = b.get_job(job.id)
     assert j.state == JobState.DONE
-    img, _ = fk._farm_imageio.read_exr(str(st.path(j.result_exr)))
+    img, _ = _read_exr(st, j.result_exr)
     ref = _reference(scene, s, job.n_units)
     assert img.tobytes() == ref.tobytes()
-    assert not st.path(f"jobs/{job.id}/units").exists()  # intermediates cleaned up
+    assert _units_left(st, job.id) == []  # intermediates cleaned up
 
 
 def test_duplicate_events_count_once(farm):
@@ -129,7 +162,7 @@ def test_restart_mid_job_loses_and_doubles_nothing(farm):
     _pump(m2, b)
     j = b.get_job(job.id)
     assert j.state == JobState.DONE
-    img, _ = fk._farm_imageio.read_exr(str(st.path(j.result_exr)))
+    img, _ = _read_exr(st, j.result_exr)
     assert img.tobytes() == _reference(scene, s, n).tobytes()
     # the merger's own counts, carried through its checkpoint across the crash
     assert (j.merge_units, j.merge_twice, j.merge_lost) == (n, 0, 0)
@@ -233,3 +266,31 @@ def test_the_fake_kernel_uses_the_kernels_settings_and_plan_types():
     assert fk.UnitResult is kernel.UnitResult  # one codec for unit results
     s = fk.RenderSettings.from_dict({"integrator": "pssmlt", "mpp": 8, "seed": 3})
     assert s.chains == integrators.get("pssmlt").traits.default_chains
+
+
+def test_a_batch_of_results_is_read_ahead_and_each_once(farm):
+    """With the Redis store the merger notes a whole batch of events before it folds, so
+    its read-ahead threads fetch even results that arrived in order (before, each was
+    read by the folding thread when its event came, with nothing read ahead), and every
+    result is read exactly once."""
+    import threading
+
+    fs, b, st, scene, s, job = farm
+    if st.root is not None:
+        pytest.skip("the file store reads results when they arrive")
+    m = Merger(b, fs, fk)
+    reads: list[tuple[int, str]] = []
+    real = m._read
+
+    def counted(job_id, idx, path):
+        reads.append((idx, threading.current_thread().name))
+        return real(job_id, idx, path)
+
+    m._read = counted  # type: ignore[method-assign]
+    m.prefetch.load = counted
+    m.state(job.id)  # the merge state exists before the results come
+    _run(b, st, scene, s, job, range(job.n_units))
+    assert m.step(0) >= job.n_units  # one batch of events (the job's own, and the results)
+    assert m.jobs[job.id].prefix_k == job.n_units
+    assert sorted(i for i, _ in reads) == list(range(job.n_units))
+    assert all(name.startswith("merge-fetch") for _, name in reads), reads

@@ -8,6 +8,8 @@ import uuid
 
 import numpy as np
 import pytest
+import redis
+from mltfarm.services import blobs as blobs_mod
 from mltfarm.services.blobs import CHUNK, BlobMissingError, RedisBlobs
 from mltfarm.services.storage import Storage
 
@@ -58,6 +60,85 @@ def test_a_film_comes_back_bitwise_and_smaller(blobs):
     stored = sum(len(v) for k, v in blobs.r.hgetall(blobs.key("jobs/j/units/u3.a1.bin")).items()
                  if k != b"meta")  # fmt: skip
     assert stored < 0.95 * len(raw)  # the byte shuffle finds the exponents
+
+
+def test_values_are_read_straight_from_the_socket(blobs):
+    """The read path that skips redis-py's parser gives what HGETALL gives, for a value
+    larger than a thread's first receive buffer, and a missing value is empty."""
+    data = np.random.default_rng(1).integers(0, 256, 3 * CHUNK + 5, dtype=np.uint8).tobytes()
+    blobs.put("jobs/r/units/u0.a1.bin", data)
+    key = blobs.key("jobs/r/units/u0.a1.bin")
+    got = blobs._hgetall_raw(key)
+    assert got is not None
+    assert {k: bytes(v) for k, v in got.items()} == blobs.r.hgetall(key)
+    assert blobs._hgetall_raw(blobs.key("jobs/r/units/nothing.bin")) == {}
+
+
+class _Trickle:
+    """A socket that hands out a reply a few bytes per recv."""
+
+    def __init__(self, data: bytes, step: int) -> None:
+        self.data, self.step, self.pos = memoryview(data), step, 0
+
+    def recv_into(self, mv) -> int:
+        n = min(self.step, len(mv), len(self.data) - self.pos)
+        mv[:n] = self.data[self.pos : self.pos + n]
+        self.pos += n
+        return n
+
+
+@pytest.mark.parametrize("step", [1, 3, 1 << 16])
+def test_the_reply_reader_reassembles_any_split(step):
+    vals = [b"meta", b"{}", b"0", bytes(range(256)) * 300, b"", b"\r\n$3\r\n"]
+    reply = f"*{len(vals)}\r\n".encode() + b"".join(b"$%d\r\n%s\r\n" % (len(v), v) for v in vals)
+    rx = blobs_mod._Rx(64)  # grows to fit the 77 kB value
+    got = blobs_mod._read_bulk_strings(_Trickle(reply, step), rx)
+    assert [bytes(v) for v in got] == vals
+    assert len(rx.buf) >= len(reply)
+
+
+@pytest.mark.parametrize(
+    ("reply", "err"),
+    [
+        (b"-WRONGTYPE Operation against a key\r\n", redis.ResponseError),
+        (b"*2\r\n$1\r\na\r\n", redis.ConnectionError),  # cut off: the server went away
+        (b"*1\r\n$1\r\nab\r\n", redis.InvalidResponse),
+        (b"*1\r\n:1\r\n", redis.InvalidResponse),
+        (b"*0\r\n+OK\r\n", redis.InvalidResponse),  # another reply behind it: out of step
+    ],
+)
+def test_the_reply_reader_refuses_what_it_cannot_vouch_for(reply, err):
+    with pytest.raises(err):
+        blobs_mod._read_bulk_strings(_Trickle(reply, 1 << 20), blobs_mod._Rx(64))
+
+
+def test_a_read_broken_mid_reply_falls_back_and_drops_the_connection(blobs, monkeypatch):
+    data = np.random.default_rng(2).integers(0, 256, 2 * CHUNK, dtype=np.uint8).tobytes()
+    blobs.put("jobs/f/units/u0.a1.bin", data)
+    real = blobs_mod._read_bulk_strings
+
+    def broken(sock, rx):
+        sock.recv_into(memoryview(bytearray(100)))  # part of the reply, then it fails
+        raise OSError("connection reset")
+
+    monkeypatch.setattr(blobs_mod, "_read_bulk_strings", broken)
+    assert blobs.get("jobs/f/units/u0.a1.bin") == data  # through redis-py's parser
+    monkeypatch.setattr(blobs_mod, "_read_bulk_strings", real)
+    # the half-read connection was dropped: the next reads are whole, by either path
+    assert blobs._hgetall_raw(blobs.key("jobs/f/units/u0.a1.bin")) is not None
+    for _ in range(3):
+        assert blobs.get("jobs/f/units/u0.a1.bin") == data
+        assert blobs.r.ping()
+
+
+def test_decoding_refuses_chunks_that_do_not_fill_the_value():
+    data = np.random.default_rng(3).integers(0, 256, 2 * CHUNK + 7, dtype=np.uint8).tobytes()
+    chunks = blobs_mod.compress(data)
+    assert blobs_mod.decompress(chunks, len(data)) == data
+    with pytest.raises(ValueError):
+        blobs_mod.decompress(chunks[:-1], len(data))  # a chunk short
+    with pytest.raises(ValueError):
+        blobs_mod.decompress(chunks[:2] + chunks[:1], len(data))  # the last one too long
 
 
 def test_replace_delete_and_missing(blobs):
