@@ -16,8 +16,6 @@ import traceback
 from collections import OrderedDict
 from typing import Any
 
-from mltfarm.services.jobs import plan_fields
-
 SCENE_CACHE = 4
 
 
@@ -72,6 +70,9 @@ class TaskRunner:
             if op == "pilot":
                 data = k.run_pilot(scene, s, int(req["piece"])).to_bytes()
             elif op == "choose":
+                # here, not at the top: the child must reach _child_main's SIG_IGN fast
+                from mltfarm.services.jobs import plan_fields
+
                 parts = [k.PilotPart.from_bytes(self.storage.read_bytes(p)) for p in req["parts"]]
                 chosen, plan = k.choose(scene, s, parts)
                 extra, plan_rec = plan_fields(chosen, plan)

@@ -216,7 +216,7 @@ def test_the_redis_result_store_on_a_cluster(tmp_path, tmp_path_factory, redis_c
         assert done["state"] == "done", done
         assert_merged_once(done)
         assert result_exr(farm, j["id"]) == reference(tmp_path_factory, FAKE, "tiny",
-                                                      {"spp": 24, "seed": 9})  # fmt: skip
+                                                      {"integrator": "pt", "spp": 24, "seed": 9})  # fmt: skip
         _assert_no_disk_used(farm)
     finally:
         farm.down()
