@@ -215,8 +215,8 @@ def test_the_redis_result_store_on_a_cluster(tmp_path, tmp_path_factory, redis_c
         done = c.wait(j["id"], poll=0.2, timeout=120)
         assert done["state"] == "done", done
         assert_merged_once(done)
-        assert result_exr(farm, j["id"]) == reference(tmp_path_factory, FAKE, "tiny",
-                                                      {"integrator": "pt", "spp": 24, "seed": 9})  # fmt: skip
+        job = {"integrator": "pt", "spp": 24, "seed": 9}
+        assert result_exr(farm, j["id"]) == reference(tmp_path_factory, FAKE, "tiny", job)
         _assert_no_disk_used(farm)
     finally:
         farm.down()
