@@ -674,10 +674,5 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
     k = int(np.clip(2 + seconds * 0.5 / max(t_two / 2, 1e-9), 4, 60))
     t2 = time.perf_counter()
     chains_for(k)
-    t_k = time.perf_counter() - t2
-    # The difference is only a rate when the short run was not slowed by a one-off (a
-    # kernel loaded on its first call in this process, a busy machine): otherwise it can
-    # be ~0 or negative, and a rate of 1e12 mutations/s planned a render of hours
-    # (test_bench_outputs). Then the long run alone, start-up included, is the rate.
-    timed = t_k - t_two > 0.25 * t_k
-    return ((k - 2) * n / (t_k - t_two) if timed else k * n / max(t_k, 1e-9)), boot_rate
+    rate = (k - 2) * n / max(time.perf_counter() - t2 - t_two, 1e-9)
+    return rate, boot_rate
