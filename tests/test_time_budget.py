@@ -125,3 +125,31 @@ def test_the_farm_enqueues_units_in_the_plans_order():
     assert b.get_job(job.id).state == JobState.RENDERING
     got = [b.claim("w", f"w/{i}", True).tid for i in range(4)]
     assert got == ["u2", "u0", "u3", "u1"]
+
+
+def test_a_stalled_probe_run_never_plans_hours_of_mutations(monkeypatch):
+    """The MLT probe times chains for 2 and k mutations and takes the difference. A stall
+    in the short run (once: a kernel's first load) left ~0 to divide by, and a unit got
+    403M mutations at 16x16. A scripted clock replays that stall exactly."""
+    from mltfarm.services.render.integrators import mlt_common
+
+    scene = kernel.load_job_scene("cornell")
+    s = _settings("mmlt", bootstrap=2048, chains=64)
+    ctx = kernel.context(scene, s)
+    clock = [0.0]
+    runs: list[int] = []
+    real = mlt_common.run_chains
+
+    def scripted(ctx, s, chains, start, depth, k, *rest):
+        real(ctx, s, chains, start, depth, k, *rest)
+        runs.append(k)
+        # 1 s per mutation, and the timed 2-mutation run stalls for almost the long one
+        clock[0] += k + (40.0 if len(runs) == 2 else 0.0)
+
+    monkeypatch.setattr(mlt_common, "run_chains", scripted)
+    monkeypatch.setattr(time, "perf_counter", lambda: clock[0])
+    rate, _ = mlt_common.probe_rates(ctx, s, seconds=10.0)
+    assert runs[:2] == [2, 2] and len(runs) == 3  # a warm-up, then the two timed runs
+    n = min(mlt_common.chains_per_unit(s), s.chains)
+    # 1 mutation per second per chain is the truth; the stalled difference said 100x that
+    assert n / 2 <= rate <= n * 1.01, (rate, runs)

@@ -666,6 +666,10 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
         else:
             run_chains(ctx, s, np.arange(n), start, chain_depth, k, film, contrib, dims(M), M)
 
+    # An untimed run first: a kernel's first call in a process (loading it from the
+    # cache, its first page faults) once made the short run below slower than the long
+    # one, and the ~0 difference planned 403M mutations per unit.
+    chains_for(2)
     # Two runs of different lengths: their difference cancels the one-off cost of the
     # start states (evaluating them, the strategy redraw), which would bias the rate low.
     t1 = time.perf_counter()
@@ -674,5 +678,9 @@ def probe_rates(ctx: SceneContext, s: Any, seconds: float) -> tuple[float, float
     k = int(np.clip(2 + seconds * 0.5 / max(t_two / 2, 1e-9), 4, 60))
     t2 = time.perf_counter()
     chains_for(k)
-    rate = (k - 2) * n / max(time.perf_counter() - t2 - t_two, 1e-9)
-    return rate, boot_rate
+    t_k = time.perf_counter() - t2
+    # A one-off stall in the short run can still leave no difference to measure; the
+    # long run's own rate (start-up included, so low) is then the safe bound.
+    if t_k - t_two > 0.05 * t_k:
+        return (k - 2) * n / (t_k - t_two), boot_rate
+    return k * n / max(t_k, 1e-9), boot_rate
