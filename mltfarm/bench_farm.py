@@ -356,7 +356,7 @@ def bench_merge(a) -> dict:
                                                 storage_dir=f.tmp / "results"))  # fmt: skip
         b = RedisBackend(f.url, config=QueueConfig(lease_ms=600_000))
         scene = kernel.load_job_scene("cornell")
-        params = RenderParams(spp=1, width=w, height=h)
+        params = RenderParams(integrator="pt", spp=1, width=w, height=h)
         s = kernel.RenderSettings.from_dict(params.to_settings_dict())
         st.save_scene(scene)
         job, rec = make_job(scene, s, kernel.Plan([], n, [1.0] * n), params, 5, "merge-bench")

@@ -447,23 +447,47 @@ class Merger:
             if j not in active:
                 self._drop(j)
         for j in sorted(active):
-            job = self.backend.get_job(j)
-            if job is None:
-                continue
-            if job.state == JobState.MERGING:
-                self.finalize(j)
-            elif job.state == JobState.RENDERING:
-                self.state(j)
+            self._guarded(j, self._tick_job, j)
         now = time.monotonic()
         for js in list(self.jobs.values()):
             if js.dirty and now - js.last_preview >= self.settings.preview_interval_seconds:
-                self.preview(js)
+                js.last_preview = now  # a failed preview waits its interval like any other
+                self._guarded(js.job_id, self.preview, js, keep=True)
             if now - js.last_ckpt >= self.settings.checkpoint_interval_seconds:
-                self.checkpoint(js)  # waited for: one per interval at most
+                self._guarded(js.job_id, self.checkpoint, js)  # one per interval at most
         n, secs = self.merged - self._flushed[0], self.merge_seconds - self._flushed[1]
         if n:
             self.backend.incr_metrics({"merged_results": n, "merge_seconds": secs})
             self._flushed = (self.merged, self.merge_seconds)
+
+    def _tick_job(self, job_id: str) -> None:
+        job = self.backend.get_job(job_id)
+        if job is None:
+            return
+        if job.state == JobState.MERGING:
+            self.finalize(job_id)
+        elif job.state == JobState.RENDERING:
+            self.state(job_id)
+
+    def _guarded(self, job_id: str, fn: Any, *args: Any, keep: bool = False) -> None:
+        """fn(*args) for one job, so that a job the merger cannot assemble (settings its
+        kernel rejects, a corrupt checkpoint) never stalls the others. Such a job fails
+        with the error once it is merging; storage errors (OSError) are retried. The
+        job's merge state is rebuilt from the store next time, unless ``keep`` (a failed
+        preview leaves the folded results as they were)."""
+        try:
+            fn(*args)
+        except TRANSIENT:
+            raise
+        except OSError:
+            log.exception("merger: job %s: storage error; retrying", job_id)
+        except Exception as e:
+            log.exception("merger: job %s failed", job_id)
+            if not keep:
+                self._drop(job_id)
+            job = self.backend.get_job(job_id)
+            if job is not None and job.state == JobState.MERGING:
+                self.backend.fail_job(job_id, f"merge failed: {type(e).__name__}: {e}")
 
     def step(self, block_ms: int) -> int:
         events = self.backend.read_events("merger", self.consumer, 100, block_ms)

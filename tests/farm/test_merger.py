@@ -294,3 +294,39 @@ def test_a_batch_of_results_is_read_ahead_and_each_once(farm):
     assert m.jobs[job.id].prefix_k == job.n_units
     assert sorted(i for i, _ in reads) == list(range(job.n_units))
     assert all(name.startswith("merge-fetch") for _, name in reads), reads
+
+
+def test_a_job_the_merger_cannot_assemble_fails_alone(farm, monkeypatch):
+    """A job whose settings its kernel rejects at assembly (as bench_farm's jobs did when
+    the default integrator became auto) fails with the error; before, the merger retried
+    it every tick, and the jobs after it in the tick got no preview and never finished."""
+    fs, b, st, scene, s, job = farm
+    m = Merger(b, fs, fk)
+    real = fk.assemble
+
+    def assemble(scene, s, total, norm, n):
+        if s.spp == 32:  # the fixture's job
+            raise ValueError("unknown integrator 'auto'")
+        return real(scene, s, total, norm, n)
+
+    monkeypatch.setattr(fk, "assemble", assemble)
+    _run(b, st, scene, s, job, list(range(job.n_units)))
+    params = RenderParams(integrator="pt", spp=8)
+    s2 = fk.RenderSettings.from_dict(params.to_settings_dict())
+    good, plan = make_job(scene, s2, fk.plan(scene, s2), params, 5, "tiny")
+    b.create_job(good, plan)
+    b.transition(good.id, (JobState.QUEUED,), JobState.RENDERING)
+    b.enqueue(good.id, "u", list(range(good.n_units)), [1.0] * good.n_units)
+    _run(b, st, scene, s2, good, list(range(good.n_units)))
+    _pump(m, b)  # previews: the broken job's fails and is logged, the good one's is written
+    assert b.get_job(good.id).preview_png
+    for j in (job, good):
+        assert b.transition(j.id, (JobState.RENDERING,), JobState.MERGING)
+    _pump(m, b)
+    m.tick()
+    bad_j, good_j = b.get_job(job.id), b.get_job(good.id)
+    assert bad_j.state == JobState.FAILED
+    assert "merge failed: ValueError: unknown integrator 'auto'" in bad_j.error
+    assert good_j.state == JobState.DONE
+    img, _ = _read_exr(st, good_j.result_exr)
+    assert img.tobytes() == _reference(scene, s2, good.n_units).tobytes()
