@@ -506,6 +506,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--json", help="also write the results here")
     a = ap.parse_args(argv)
+    # SIGTERM (timeout(1), CI) unwinds through the farms' cleanup: the processes they start
+    # are in sessions of their own and would outlive an abrupt exit, holding its pipes.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     out: dict[str, dict] = {}
     for name, fn in (("merge", bench_merge), ("api", bench_api), ("overhead", bench_overhead),
                      ("scaling", bench_scaling), ("budget", bench_budget)):  # fmt: skip
