@@ -378,3 +378,21 @@ def test_time_fit_gives_separate_direct_a_share_of_the_budget():
     }
     pool = kernel.fit_to_time(mh.scene("pool"), dataclasses.replace(s, max_depth=4), 2.0, 1, 0.2)
     assert "direct_spp" not in pool.options  # area light: no separate direct lighting
+
+
+def test_one_acceptance_rule_for_every_chain_integrator():
+    """pssmlt, mmlt and mlt accept and weight their splats through one lane; its edge
+    cases are the semantics every chain relies on."""
+    from mltfarm.services.render.integrators.acceptance import acceptance, splat_weights
+
+    assert acceptance(2.0, 1.0, 1.0, True) == (0.5, 1.0, False)
+    assert acceptance(2.0, 1.0, 3.0, True) == (1.0, 1.0, False)  # Veach's T ratio counts
+    assert acceptance(2.0, 4.0, 0.25, True) == (0.5, 4.0, False)
+    assert acceptance(0.0, 1e-30, 1.0, True)[0] == 1.0  # a dark start takes any light
+    assert acceptance(1.0, 5.0, 1.0, False) == (0.0, 0.0, False)  # an invalid proposal
+    assert acceptance(1.0, 0.0, 1.0, True)[0] == 0.0
+    for nan_case in ((1.0, float("nan"), 1.0), (1.0, float("inf"), 1.0), (1.0, 2.0, float("nan"))):
+        a, I_y, bad = acceptance(*nan_case, True)
+        assert (a, I_y, bad) == (0.0, 0.0, True)  # counted and rejected, never splatted
+    assert splat_weights(0.5, 2.0, 1.0) == (0.5, 0.25)
+    assert splat_weights(0.0, 0.0, 0.0) == (0.0, 0.0)

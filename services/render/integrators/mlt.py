@@ -44,7 +44,6 @@ not bias.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -54,6 +53,7 @@ from ..jit import kernel
 from ..job import Budget
 from . import mlt_mutations as mm
 from . import mlt_perturb as mp
+from .acceptance import acceptance, splat_weights
 from .common import SceneContext
 from .mlt_layout import Step, step_dims, step_uniforms
 from .mlt_path import Measure, Paths, measure
@@ -116,17 +116,11 @@ def metropolis(ok, ratio, lum_x, lum_y, u_acc, mx, my, sums, stats, a, wy, wx, a
     being False, so they are counted from the measure itself)."""
     n = ok.shape[0]
     for i in range(n):
-        r, Iy, Ix = ratio[i], lum_y[i] if ok[i] else 0.0, lum_x[i]
-        if not (math.isfinite(lum_y[i]) and math.isfinite(r)):
+        ai, Iy, nonfinite = acceptance(lum_x[i], lum_y[i], ratio[i], ok[i])
+        if nonfinite:
             bad[0] += 1
-            Iy, r = 0.0, 0.0
-        num = Iy * r
-        ai = min(1.0, num / Ix) if Ix > 0.0 else 1.0
-        if not (ok[i] and num > 0.0 and math.isfinite(ai)):
-            ai = 0.0
         a[i] = ai
-        wy[i] = ai / Iy if Iy > 0.0 else 0.0
-        wx[i] = (1.0 - ai) / Ix if Ix > 0.0 else 0.0
+        wy[i], wx[i] = splat_weights(ai, lum_x[i], Iy)
         acc[i] = u_acc[i] < ai
     for i in range(n):
         if my.pixel[i] >= 0 and wy[i] > 0.0:

@@ -36,6 +36,7 @@ from ..job import (
 from ..sampling import AliasTable
 from ..scene.compiled import LIGHT_POINT, LIGHT_SPOT
 from . import mmlt, pssmlt
+from .acceptance import acceptance, splat_weights
 from .base import traits
 from .common import SceneContext
 from .layout import CameraDim, one_strategy
@@ -547,20 +548,16 @@ def metropolis_step(I_x, I_y, u_accept, large, kelemen, p_large, b, gain, pix_x,
     else keep (restore) the current row. tally (4,) int64 += accepted, large steps,
     large steps accepted, non-finite targets (which are rejected)."""
     for i in range(I_x.shape[0]):
-        Iy, Ix = I_y[i], I_x[i]
-        finite = math.isfinite(Iy)
-        if not finite:
+        Ix = I_x[i]
+        a, Iy, bad = acceptance(Ix, I_y[i], 1.0, True)  # Kelemen's mutations are symmetric
+        finite = not bad
+        if bad:
             tally[3] += 1
-            Iy = 0.0
-        a = min(1.0, Iy / Ix) if Ix > 0.0 else 1.0
-        if not (Iy > 0.0):
-            a = 0.0
         if kelemen:
             w_y = (a + large[i]) / (Iy + p_large * b[i])
             w_x = (1.0 - a) / (Ix + p_large * b[i])
         else:
-            w_y = a / Iy if Iy > 0.0 else 0.0
-            w_x = (1.0 - a) / Ix if Ix > 0.0 else 0.0
+            w_y, w_x = splat_weights(a, Ix, Iy)
         w_y, w_x = w_y * gain[i], w_x * gain[i]
         for j in range(pix_y.shape[1]):
             if finite and pix_y[i, j] >= 0:
