@@ -40,13 +40,19 @@ def farm(tmp_path, request):
         request.addfinalizer(lambda: _drop_namespace(st, fs.namespace))
     scene = fk.load_job_scene("tiny")
     st.save_scene(scene)
-    params = RenderParams(integrator="pt", spp=32)
+    s, job = _rendering_job(b, scene, spp=32)
+    return fs, b, st, scene, s, job
+
+
+def _rendering_job(b, scene, spp: int):
+    """A pt job on ``scene``, rendering, its units queued: (settings, job)."""
+    params = RenderParams(integrator="pt", spp=spp)
     s = fk.RenderSettings.from_dict(params.to_settings_dict())
     job, plan = make_job(scene, s, fk.plan(scene, s), params, 5, "tiny")
     b.create_job(job, plan)
     b.transition(job.id, (JobState.QUEUED,), JobState.RENDERING)
     b.enqueue(job.id, "u", list(range(job.n_units)), [1.0] * job.n_units)
-    return fs, b, st, scene, s, job
+    return s, job
 
 
 def _drop_namespace(st, ns: str) -> None:
@@ -311,12 +317,7 @@ def test_a_job_the_merger_cannot_assemble_fails_alone(farm, monkeypatch):
 
     monkeypatch.setattr(fk, "assemble", assemble)
     _run(b, st, scene, s, job, list(range(job.n_units)))
-    params = RenderParams(integrator="pt", spp=8)
-    s2 = fk.RenderSettings.from_dict(params.to_settings_dict())
-    good, plan = make_job(scene, s2, fk.plan(scene, s2), params, 5, "tiny")
-    b.create_job(good, plan)
-    b.transition(good.id, (JobState.QUEUED,), JobState.RENDERING)
-    b.enqueue(good.id, "u", list(range(good.n_units)), [1.0] * good.n_units)
+    s2, good = _rendering_job(b, scene, spp=8)
     _run(b, st, scene, s2, good, list(range(good.n_units)))
     _pump(m, b)  # previews: the broken job's fails and is logged, the good one's is written
     assert b.get_job(good.id).preview_png
