@@ -186,3 +186,22 @@ def test_embree_upload_rejects_bad_buffers() -> None:
         embree_mesh.attach_triangles(handle, v, f)  # float64
     with pytest.raises(ValueError):
         embree_mesh.attach_triangles(handle, v.astype(np.float32), f.astype(np.int64))
+
+
+def test_a_warm_worker_has_trimesh_and_the_normals_kernel_loaded() -> None:
+    """kernel.warm_up (before a worker's first task) covers mesh files too: in a fresh
+    process, trimesh is imported and the normals kernel has a compiled specialization."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from mltfarm.services.render import kernel\n"
+        "from mltfarm.services.render.scene import meshes\n"
+        "assert 'trimesh' not in sys.modules\n"
+        "kernel.warm_up()\n"
+        "assert 'trimesh' in sys.modules\n"
+        "assert meshes._accumulate_normals.signatures, 'normals kernel not loaded'\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]

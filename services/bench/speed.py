@@ -196,6 +196,9 @@ t0 = time.perf_counter()
 from mltfarm.services.render import kernel
 t_import = time.perf_counter() - t0
 t0 = time.perf_counter()
+kernel.warm_up()  # once per process, before a worker's first task (trimesh, the kernels)
+t_warm = time.perf_counter() - t0
+t0 = time.perf_counter()
 scene = kernel.load_job_scene(sys.argv[1])
 t_load = time.perf_counter() - t0
 s = kernel.RenderSettings(integrator="pt", spp=4, seed=1, width=64, height=64)
@@ -208,7 +211,8 @@ res = [kernel.run_unit(scene, s, u, None) for u in range(pl.n_units)]
 t_render = time.perf_counter() - t0
 tot = kernel.merge_films(res)
 img, _ = kernel.assemble(scene, s, tot, None, pl.n_units)
-print(json.dumps({"import_s": t_import, "load_s": t_load, "context_bvh_s": t_ctx,
+print(json.dumps({"import_s": t_import, "warm_up_s": t_warm, "load_s": t_load,
+                  "context_bvh_s": t_ctx, "load_and_bvh_s": t_load + t_ctx,
                   "render_64x64x4spp_s": t_render, "finite": bool((img == img).all()),
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """

@@ -34,6 +34,7 @@ from .job import (
     UnsupportedError,
     unit_rng,
 )
+from .scene import meshes
 from .scene.compiled import CompiledScene
 
 __all__ = [
@@ -250,12 +251,14 @@ _WARM: list[WarmUp] = []  # this process's warm_up, once
 
 def warm_up() -> WarmUp:
     """Compile (first run after an install or an upgrade) or load every render kernel by
-    running each integrator once on a tiny built-in scene, so that no task pays for it.
+    running each integrator once on a tiny built-in scene, and load a one-triangle mesh
+    file (trimesh's import, the normals kernel), so that no task pays for it.
     Once per process: later calls return the first call's report."""
     if _WARM:
         return _WARM[0]
     t0 = time.perf_counter()
     c0, l0 = jit.compile_counts()
+    meshes.warm_up()
     scene = load_job_scene("cornell")
     tiny = {"width": 8, "height": 8, "seed": 1, "spp": 1, "mpp": 1.0, "bootstrap": 4096,
             "chains": 64}  # fmt: skip
