@@ -6,6 +6,9 @@
     python -m mltfarm.bench_farm overhead --spp 96 --width 400 --height 250
     python -m mltfarm.bench_farm scaling --spp 48 --width 400 --height 250
     python -m mltfarm.bench_farm budget --scene door --seconds 20 [--integrators pt mlt]
+    python -m mltfarm.bench_farm budget --scene pool --width 96 --height 60 --seconds 60 \
+        --integrators pt bdpt pssmlt mmlt mlt auto --references references/quick --local-only
+                                              # equal time by the deadline, scored
 
 Each benchmark starts its own private redis-server on a free loopback port and its own
 processes, and removes its temporary files at the end.
@@ -30,6 +33,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 TOKEN = "bench-token"
 
@@ -174,17 +178,25 @@ def bench_budget(a) -> dict:
     T = a.seconds
     size = {"width": a.width, "height": a.height}
     rows: dict[str, dict] = {}
+    score = _scorer(a) if a.references else None
     tmp = Path(tempfile.mkdtemp(prefix="mltfarm-bench-"))
     try:
         for integ in a.integrators:
-            p = RenderParams(integrator=integ, time_budget=T, seed=1, **size)
+            p = RenderParams(integrator=integ, time_budget=T, seed=a.seed, **size)
             r = render_local(a.scene, p, tmp / f"{integ}.exr", workers=2)
             work = r.counts.get("mutations") or r.counts.get("samples")
+            auto = (r.job.settings.get("options") or {}).get("auto") or {}
             rows[integ] = {"local_seconds": r.wall_seconds, "local_ratio": r.wall_seconds / T,
                            "local_units": [r.job.units_done, r.job.n_units],
-                           "local_work": work}  # fmt: skip
+                           "local_work": work, "chosen": auto.get("chosen", integ)}  # fmt: skip
+            if score is not None:
+                rows[integ].update(score(r.exr))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    if score is not None:
+        _print_equal_time(rows, a, T)
+    if a.local_only:
+        return {"seconds": T, "rows": rows, "target": "every ratio within 0.95 .. 1.05"}
     with farm() as f:
         api = f.api()
         f.start("scheduler")
@@ -207,6 +219,39 @@ def bench_budget(a) -> dict:
         print(f"{integ:10s} {row['local_seconds']:8.2f} {row['local_ratio']:6.3f} {units:>10s} "
               f"{row['farm_seconds']:8.2f} {row['farm_ratio']:6.3f}")  # fmt: skip
     return {"seconds": T, "rows": rows, "target": "every ratio within 0.95 .. 1.05"}
+
+
+def _scorer(a) -> Any:
+    """exr -> its relMSE against the bench reference of (scene, resolution), raw and less
+    the reference's own floor, as ``mltfarm bench`` scores its renders."""
+    from mltfarm.services.bench import metrics
+    from mltfarm.services.bench.references import label_of, load_reference
+    from mltfarm.services.render import imageio, kernel
+
+    scene = kernel.load_job_scene(a.scene)
+    s = kernel.RenderSettings(width=a.width, height=a.height)
+    ref = load_reference(Path(a.references), label_of(a.scene), scene, s)
+
+    def score(exr: Path) -> dict[str, float]:
+        img, _ = imageio.read_exr(str(exr))
+        e = metrics.errors(img[..., :3], ref.image, ref.floor, flip=False)
+        return {"relmse": float(e["relmse"] or 0.0),
+                "relmse_corrected": float(e["relmse_corrected"] or 0.0)}  # fmt: skip
+
+    return score
+
+
+def _print_equal_time(rows: dict[str, dict], a, T: float) -> None:
+    """Equal time by the deadline: each render's error and its ratio to the best fixed
+    integrator's (auto's choice is named; auto is never its own best)."""
+    fixed = {k: r["relmse_corrected"] for k, r in rows.items() if k != "auto"}
+    best = min(fixed, key=fixed.__getitem__) if fixed else None
+    print(f"\nequal time by the deadline: {a.scene} {a.width}x{a.height}, --time {T:g}, "
+          f"seed {a.seed}; relMSE less the reference floor")  # fmt: skip
+    for integ, r in rows.items():
+        ratio = r["relmse_corrected"] / fixed[best] if best else float("nan")
+        print(f"{integ:8s} {r['chosen']:8s} wall {r['local_seconds']:7.2f} s  relMSE "
+              f"{r['relmse_corrected']:.4g}  / best ({best}) {ratio:.3f}")  # fmt: skip
 
 
 def _vm_hwm(pid: int) -> int:
@@ -505,6 +550,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, default=100)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--json", help="also write the results here")
+    ap.add_argument("--seed", type=int, default=1, help="budget: the jobs' seed")
+    ap.add_argument("--references", help="budget: score each local EXR against the bench "
+                    "reference in this folder (mltfarm bench --build-references)")  # fmt: skip
+    ap.add_argument("--local-only", action="store_true", help="budget: skip the process farm")
     a = ap.parse_args(argv)
     # SIGTERM (timeout(1), CI) unwinds through the farms' cleanup: the processes they start
     # are in sessions of their own and would outlive an abrupt exit, holding its pipes.

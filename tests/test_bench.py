@@ -158,6 +158,26 @@ def test_bench_outputs(tiny_reference, tmp_path) -> None:
     assert "Convergence-rate check" in (out / "README.md").read_text()
 
 
+def test_deadline_budget_bench_scores_each_render(tiny_reference, tmp_path, capsys) -> None:
+    """``bench_farm budget --references``: equal time by the deadline, each local EXR
+    scored against the bench reference as ``mltfarm bench`` scores its renders."""
+    from mltfarm import bench_farm
+
+    refs, _ = tiny_reference
+    out = tmp_path / "budget.json"
+    rc = bench_farm.main(["budget", "--scene", "cornell", "--width", "16", "--height", "16",
+                          "--seconds", "1.5", "--integrators", "pt", "bdpt", "--references",
+                          str(refs), "--local-only", "--json", str(out)])  # fmt: skip
+    assert rc == 0
+    rows = json.loads(out.read_text())["budget"]["rows"]
+    assert set(rows) == {"pt", "bdpt"} and rows["pt"]["chosen"] == "pt"
+    for r in rows.values():
+        assert 0 < r["relmse_corrected"] <= r["relmse"] and math.isfinite(r["relmse"])
+        assert r["local_work"] > 0
+    table = capsys.readouterr().out
+    assert "equal time by the deadline" in table and "/ best (" in table
+
+
 # -- the quick benchmark (CI) --------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.ci
