@@ -171,7 +171,6 @@ def bench_budget(a) -> dict:
     """``--time T`` without spp/mpp, per integrator: wall seconds on the local farm (from
     the call to the written EXR) and on a farm of processes (from submit to done), and
     the work done; the goal is every wall within 5 % of T."""
-    from mltfarm.api.client import FarmClient
     from mltfarm.local import render_local
     from mltfarm.services.jobs import RenderParams
 
@@ -195,8 +194,15 @@ def bench_budget(a) -> dict:
         shutil.rmtree(tmp, ignore_errors=True)
     if score is not None:
         _print_equal_time(rows, a, T)
-    if a.local_only:
-        return {"seconds": T, "rows": rows, "target": "every ratio within 0.95 .. 1.05"}
+    if not a.local_only:
+        _farm_budget(a, rows, T, size)
+    return {"seconds": T, "rows": rows, "target": "every ratio within 0.95 .. 1.05"}
+
+
+def _farm_budget(a, rows: dict[str, dict], T: float, size: dict) -> None:
+    """The same jobs on a farm of processes, from submit to done, into rows."""
+    from mltfarm.api.client import FarmClient
+
     with farm() as f:
         api = f.api()
         f.start("scheduler")
@@ -207,7 +213,8 @@ def bench_budget(a) -> dict:
         c.wait(warm["id"], poll=0.2)
         for integ in a.integrators:
             t0 = time.perf_counter()
-            job = c.submit(a.scene, {"integrator": integ, "time_budget": T, "seed": 1, **size})
+            job = c.submit(a.scene, {"integrator": integ, "time_budget": T, "seed": a.seed,
+                                     **size})  # fmt: skip
             done = c.wait(job["id"], poll=0.05)
             dt = time.perf_counter() - t0
             rows[integ].update(farm_seconds=dt, farm_ratio=dt / T, farm_state=done["state"])
@@ -218,7 +225,6 @@ def bench_budget(a) -> dict:
         units = f"{row['local_units'][0]}/{row['local_units'][1]}"
         print(f"{integ:10s} {row['local_seconds']:8.2f} {row['local_ratio']:6.3f} {units:>10s} "
               f"{row['farm_seconds']:8.2f} {row['farm_ratio']:6.3f}")  # fmt: skip
-    return {"seconds": T, "rows": rows, "target": "every ratio within 0.95 .. 1.05"}
 
 
 def _scorer(a) -> Any:
