@@ -93,9 +93,11 @@ class Intake:
             msg = " ".join(str(e).replace(folder, "").split()) or type(e).__name__
             raise InputError(422, f"invalid scene: {msg[:1000]}") from e
 
-    def submit(self, params: JobSettings, source: dict[str, Any]) -> tuple[Any, dict]:
+    def submit(self, params: JobSettings, source: dict[str, Any], slots: int = 1
+               ) -> tuple[Any, dict]:  # fmt: skip
         """``source`` is {"name": str} | {"inline": dict} | {"file": Path, "filename": str}
-        | {"bundle": Path, "scene_file": str | None}. Returns (job, plan record)."""
+        | {"bundle": Path, "scene_file": str | None}; ``slots`` is the farm's live task
+        slots (a time budget plans its chains for them). Returns (job, plan record)."""
         job_id = new_job_id()
         try:
             scene = self._scene(job_id, source)
@@ -109,7 +111,7 @@ class Intake:
             try:
                 s = self.kernel.RenderSettings.from_dict(settings)
                 if params.time_budget and not ({"spp", "mpp"} & params.model_fields_set):
-                    s = self.kernel.for_time_budget(scene, s)  # the deadline ends it
+                    s = self.kernel.for_time_budget(scene, s, slots)  # the deadline ends it
                 plan = self.kernel.plan(scene, s)
             except (ValueError, TypeError, AssertionError) as e:
                 raise InputError(422, f"invalid settings: {e}") from e

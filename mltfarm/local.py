@@ -52,7 +52,7 @@ def prepare(kernel: Kernel, source: str | Path, params: RenderParams, fs: FarmSe
     check_limits(params, scene.width, scene.height, fs)
     s = kernel.RenderSettings.from_dict(params.to_settings_dict())
     if params.time_budget and not ({"spp", "mpp"} & params.model_fields_set):
-        s = kernel.for_time_budget(scene, s)
+        s = kernel.for_time_budget(scene, s, workers or os.cpu_count() or 1)
     return scene, s, kernel.plan(scene, s)
 
 

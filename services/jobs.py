@@ -218,6 +218,7 @@ class Job:
     started_at: float | None = None
     finished_at: float | None = None
     deadline: float | None = None
+    bootstrap_until: float | None = None  # a time budget's cut of an open bootstrap
     error: str = ""
     result_exr: str = ""
     result_png: str = ""
@@ -252,7 +253,7 @@ class Job:
         "merge_duplicates",
     )
     _FLOAT = ("cost_total", "cost_done", "created_at")
-    _OPT_FLOAT = ("b", "b_se", "started_at", "finished_at", "deadline")
+    _OPT_FLOAT = ("b", "b_se", "started_at", "finished_at", "deadline", "bootstrap_until")
 
     def to_fields(self) -> dict[str, str]:
         d = asdict(self)
@@ -298,13 +299,22 @@ class Job:
     def terminal(self) -> bool:
         return self.state in TERMINAL
 
+    def slot_share(self) -> float:
+        """The share of the time left that a unit claimed now may take if its work
+        outlasts the deadline (the render kernel's ``Budget.for_open_unit``): one round
+        of the running units, this one included, out of all that are still to end."""
+        running = max(self.running, 1)
+        return running / (running + max(self.queued, 0))
+
     def progress(self, now: float | None = None) -> dict[str, Any]:
         """Tasks and mutations (or samples) done out of total, and an ETA in seconds."""
         now = time.time() if now is None else now
         n_tasks = (self.n_pilot + (1 if self.n_pilot else 0) + self.n_bootstrap
                    + (1 if self.is_mlt else 0) + self.n_units)  # fmt: skip
-        done = (self.pilot_done + (1 if self.choice else 0) + self.bootstrap_done
-                + (1 if self.norm else 0) + self.units_done)  # fmt: skip
+        # once normalized, the bootstrap is whole (a cut one dropped its queued ranges)
+        boot = self.n_bootstrap if self.norm else self.bootstrap_done
+        done = (self.pilot_done + (1 if self.choice else 0) + boot + (1 if self.norm else 0)
+                + self.units_done)  # fmt: skip
         w, h = self.width, self.height
         s = self.settings
         if s.get("integrator") in MLT_INTEGRATORS:
@@ -369,4 +379,7 @@ def plan_fields(s, plan) -> tuple[dict[str, str], dict[str, Any]]:
     order = getattr(plan, "order", None)
     if order is not None:
         rec["order"] = [int(i) for i in order]
+    window = float(getattr(plan, "bootstrap_window", 0.0) or 0.0)
+    if window:
+        rec["bootstrap_window"] = window
     return fields, rec

@@ -16,12 +16,13 @@ One job (slot of ``{<id>}``)
       ``running`` (tasks holding a lease), ``queued`` (tasks waiting), ``cost_total``/
       ``cost_done`` (relative unit cost, for the ETA), ``norm`` (name of the normalization
       in the result store), ``b`` and ``b_se`` (its standard error), ``created_at``/
-      ``started_at``/``finished_at``/``deadline`` (unix seconds), ``error``, ``result_exr``/
+      ``started_at``/``finished_at``/``deadline``/``bootstrap_until`` (unix seconds; the
+      last is when an open bootstrap is cut), ``error``, ``result_exr``/
       ``result_png``/``preview_png`` (result store names), ``c:<name>`` (sums of the
       kernel's unit counts: samples, mutations, rays, ...), ``merge_*`` (the merger's own
       counts once done).
   ``ns:job:{<id>}:plan`` (string, JSON)   the kernel plan: ``bootstrap_ranges``,
-      ``n_units``, ``unit_cost``.
+      ``n_units``, ``unit_cost``, optionally ``order`` and ``bootstrap_window``.
   ``ns:job:{<id>}:tasks`` (hash)   ``<tid>`` -> JSON task record: ``index``, ``state``
       (queued, running, done, dropped, failed), ``attempt`` (incremented by every claim: the
       fencing token), ``worker``/``consumer`` (holder of the current attempt), ``failures``,

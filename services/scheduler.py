@@ -10,7 +10,9 @@ restarted (or run twice) at any time:
   a restart never decides again); then go on as from ``queued``.
 * ``bootstrapping``: once every range is done, enqueue the normalization task ``n0`` (a
   worker runs ``finish_bootstrap``: b and the chain start states); once it is done, enqueue
-  the units, each a batch of chains x mutations sized by the kernel's plan.
+  the units, each a batch of chains x mutations sized by the kernel's plan. An open-ended
+  bootstrap (the plan's ``bootstrap_window``) is cut at ``bootstrap_until``: its queued
+  ranges are dropped, the running ones finish, and ``n0`` uses the prefix done.
 * ``rendering``: when every unit is done (or, with a time budget, when the deadline has
   passed: queued units are dropped and running ones finish), move to ``merging``.
 
@@ -65,7 +67,7 @@ class Scheduler:
             self._start(job, JobState.PILOTING, {})
             return
         if job.state == JobState.BOOTSTRAPPING:
-            if job.bootstrap_done < job.n_bootstrap:
+            if job.bootstrap_done < job.n_bootstrap and not self._bootstrap_cut(job, now):
                 return
             if not job.norm:
                 b.enqueue(job_id, "n", [0], [1.0])
@@ -91,9 +93,27 @@ class Scheduler:
                     return
                 b.transition(job_id, (JobState.RENDERING,), JobState.MERGING)
 
+    def _bootstrap_cut(self, job: Job, now: float) -> bool:
+        """Whether an open bootstrap is over: past ``bootstrap_until``, with its queued
+        ranges dropped (all but the first, if none is done or running) and none running."""
+        if not job.bootstrap_until or now < job.bootstrap_until:
+            return False
+        if job.queued:
+            keep = job.bootstrap_done + job.running == 0
+            n = self.backend.drop_queued(job.id, "b", keep_one=keep)
+            if n:
+                log.info("job %s: bootstrap window over, dropped %d queued ranges", job.id, n)
+            job = self.backend.get_job(job.id) or job
+        return job.bootstrap_done > 0 and job.queued == 0 and job.running == 0
+
     def _start(self, job: Job, state: JobState, fields: dict) -> None:
         """Enqueue the bootstrap ranges (MLT) or the units and leave ``state``."""
         if job.n_bootstrap:
+            window = float((self.backend.get_plan(job.id) or {}).get("bootstrap_window") or 0)
+            deadline = fields.get("deadline") or job.deadline
+            if window and deadline:
+                now = time.time()
+                fields = {**fields, "bootstrap_until": now + window * max(deadline - now, 0)}
             self.backend.enqueue(job.id, "b", list(range(job.n_bootstrap)),
                                  [1.0] * job.n_bootstrap)  # fmt: skip
             self.backend.transition(job.id, (state,), JobState.BOOTSTRAPPING, fields)
@@ -116,7 +136,7 @@ class Scheduler:
         fails = self.backend.worker_failures(job.id)
         if not fails:
             return
-        live = self.backend.live_worker_ids(max_age=3 * self.settings.heartbeat + 5)
+        live = self.backend.live_worker_ids(max_age=self.settings.worker_silence)
         ban = self.settings.ban_after_failures
         if live and all(fails.get(w, 0) >= ban for w in live):
             info = [self.backend.task_info(job.id, f"u{i}") for i in range(min(job.n_units, 64))]

@@ -83,6 +83,11 @@ class FarmSettings(BaseSettings):
     max_bundle_members: int = Field(2000, ge=1)
     max_inline_scene_bytes: int = Field(64 * 2**20, ge=1024)
 
+    @property
+    def worker_silence(self) -> float:
+        """Seconds without a heartbeat after which a worker counts as lost."""
+        return 3 * self.heartbeat + 5
+
     def finish_margin(self, time_budget: float) -> float:
         """Seconds before the end of a time budget at which its units stop: room for the
         last merge and the EXR (at most 3 % of the budget)."""

@@ -8,7 +8,9 @@ work it did, which is what the image is normalized by.
 * a unit other than the first that starts after the deadline does nothing; the first
   always does one pass or mutation, so a job always has an image;
 * ``for_time_budget`` plans more work than fits, so the deadline ends the render;
-* separate direct-lighting units are dispatched before the chains.
+* separate direct-lighting units are dispatched before the chains;
+* a chain unit takes its fair share of the time left (one round of the farm's running
+  units), so a farm with fewer slots than chain units still runs every chain.
 
 No test here measures wall time (the benchmark ``python -m mltfarm.bench_farm budget``
 does); the budgets are either over already or far away.
@@ -31,6 +33,12 @@ FAR = Budget(start=0.0, deadline=time.time() + 10 * 86400.0)
 def _settings(integrator: str, **kw) -> kernel.RenderSettings:
     base = {"width": 24, "height": 16, "seed": 3, "time_budget": 30.0}
     return kernel.RenderSettings(integrator=integrator, **(base | kw))
+
+
+def _open(scene, integrator: str) -> kernel.RenderSettings:
+    """Open-ended chain settings whose bootstrap the farm cut at its first range."""
+    s = kernel.for_time_budget(scene, _settings(integrator))
+    return dataclasses.replace(s, bootstrap=8192)
 
 
 def _norm(scene, s):
@@ -73,7 +81,7 @@ def test_a_sampled_unit_with_time_left_does_whole_passes():
 @pytest.mark.parametrize("integrator", ["pssmlt", "mmlt", "mlt"])
 def test_a_cut_chain_unit_is_its_chains_for_fewer_mutations(integrator):
     scene = kernel.load_job_scene("cornell")
-    s = kernel.for_time_budget(scene, _settings(integrator, bootstrap=8192))
+    s = _open(scene, integrator)
     norm = _norm(scene, s)
     cut = kernel.run_unit(scene, s, 0, norm, OVER)
     chains = min(s.n_chains, kernel.integrators.traits(s).chains_per_unit)
@@ -89,12 +97,67 @@ def test_a_cut_chain_unit_is_its_chains_for_fewer_mutations(integrator):
     assert np.isfinite(img).all() and img.mean() > 0 and meta["mutations"] == chains
 
 
-def test_open_ended_chains_fill_a_large_farm():
+def test_open_ended_chains_are_one_unit_per_slot_and_fill_a_large_farm():
     scene = kernel.load_job_scene("cornell")
     for name in ("pssmlt", "mmlt", "mlt"):
-        s = kernel.for_time_budget(scene, _settings(name))
-        assert kernel.plan(scene, s).n_units >= 32, name
-        assert np.ceil(s.mpp * 24 * 16 / s.n_chains) > 1e4, name  # mutations per chain
+        base = _settings(name)
+        small = kernel.for_time_budget(scene, base, slots=2)
+        assert small.n_chains == base.n_chains, name  # the default chains: 2 units
+        assert kernel.plan(scene, small).n_units == 2, name
+        large = kernel.for_time_budget(scene, base, slots=48)
+        assert kernel.plan(scene, large).n_units == 48, name
+        for s in (small, large):
+            assert s.open_slots in (2, 48)
+            assert np.ceil(s.mpp * 24 * 16 / s.n_chains) > 1e4, name  # mutations per chain
+    # pt's open plan does not depend on the farm's size
+    pt = kernel.for_time_budget(scene, _settings("pt"), slots=48)
+    assert (
+        kernel.plan(scene, pt).n_units
+        == kernel.plan(scene, kernel.for_time_budget(scene, _settings("pt"), slots=1)).n_units
+    )
+
+
+def test_an_open_unit_takes_one_round_of_the_time_left():
+    b = Budget(start=0.0, deadline=100.0, slot_share=2 / 32)
+    assert b.for_open_unit(now=36.0) == Budget(0.0, 36.0 + 64.0 / 16)  # its share, taken
+    assert b.for_open_unit(now=120.0).deadline == 100.0  # past the deadline: none left
+    assert Budget(0.0, 100.0).for_open_unit(now=36.0).deadline == 100.0  # nothing waits
+    assert Budget(0.0, 100.0, 7.0).for_open_unit(now=36.0).deadline == 100.0
+
+
+@pytest.mark.parametrize("integrator", ["pssmlt", "mlt"])
+def test_a_chain_unit_stops_at_its_share_not_at_the_jobs_deadline(integrator):
+    scene = kernel.load_job_scene("cornell")
+    s = _open(scene, integrator)
+    norm = _norm(scene, s)
+    none_left = dataclasses.replace(FAR, slot_share=0.0)  # the deadline is days away
+    first = kernel.run_unit(scene, s, 0, norm, none_left)
+    chains = min(s.n_chains, kernel.integrators.traits(s).chains_per_unit)
+    assert first.counts["mutations"] == chains  # unit 0 still makes its first mutation
+    late = kernel.run_unit(scene, s, 1, norm, none_left)
+    assert late.counts["mutations"] == 0
+
+
+def test_an_open_bootstrap_is_normalized_from_the_prefix_the_farm_reached():
+    scene = kernel.load_job_scene("cornell")
+    s = kernel.for_time_budget(scene, _settings("mmlt"), slots=2)
+    pl = kernel.plan(scene, s)
+    assert s.bootstrap >= 1 << 24 and pl.bootstrap_window == 0.1
+    (a0, b0), (a1, b1), (a2, b2) = pl.bootstrap_ranges[:3]
+    parts = [kernel.run_bootstrap(scene, s, a, b) for a, b in ((a0, b0), (a1, b1))]
+    norm = kernel.finish_bootstrap(scene, s, parts)
+    # the same as a fixed render with that many bootstrap samples: a sample is a
+    # function of its index, however the ranges were cut
+    fixed = dataclasses.replace(s, open_slots=0, time_budget=None, bootstrap=b1)
+    ref = _norm(scene, fixed)
+    assert norm.b == ref.b and norm.b_n.sum() == b1
+    np.testing.assert_array_equal(norm.chain_start, ref.chain_start)
+    np.testing.assert_array_equal(norm.chain_gain, ref.chain_gain)
+    gap = [parts[0], kernel.run_bootstrap(scene, s, a2, b2)]
+    with pytest.raises(ValueError, match="do not tile"):
+        kernel.finish_bootstrap(scene, s, gap)
+    with pytest.raises(ValueError, match="expected"):  # a fixed bootstrap needs every part
+        kernel.finish_bootstrap(scene, dataclasses.replace(s, open_slots=0), parts)
 
 
 def test_direct_light_units_are_dispatched_before_the_chains():

@@ -217,18 +217,24 @@ class WorkerAgent:
             start, stop = job.bootstrap_ranges[t.index]
             req.update(op="bootstrap", start=start, stop=stop)
         elif t.kind == "n":
-            parts = [
-                self.backend.task_info(t.job_id, f"b{i}").get("result", "")
-                for i in range(job.n_bootstrap)
-            ]
-            if not all(parts):
-                raise RuntimeError("normalization started before every bootstrap part was done")
-            req.update(op="normalize", parts=parts)
+            req.update(op="normalize", parts=self._bootstrap_parts(job))
         else:
             req.update(op="unit", unit=t.index, norm=job.norm or None)
             if job.deadline:  # a time budget: the unit stops at the deadline
-                req["budget"] = [float(job.started_at or job.created_at), float(job.deadline)]
+                start = float(job.started_at or job.created_at)
+                req["budget"] = [start, float(job.deadline), job.slot_share()]
         return req
+
+    def _bootstrap_parts(self, job: Any) -> list[str]:
+        """The bootstrap results the normalization reads: all of them, or with a cut
+        (``bootstrap_until``) the ranges done before the first that is not."""
+        infos = self.backend.task_infos(job.id, [f"b{i}" for i in range(job.n_bootstrap)])
+        parts = [i.get("result", "") if i.get("state") == "done" else "" for i in infos]
+        if job.bootstrap_until and parts[0]:
+            return parts[: parts.index("")] if "" in parts else parts
+        if not all(parts):
+            raise RuntimeError("normalization started before every bootstrap part was done")
+        return parts
 
     def _fenced(self, t: ClaimedTask, call: str, out: Outcome | None) -> None:
         """What the farm answered a call about attempt ``t``, when it is not "go on"."""

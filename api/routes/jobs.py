@@ -13,6 +13,7 @@ from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from mltfarm.services.jobs import TERMINAL, JobState
+from mltfarm.services.queue.base import live_slots
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
@@ -123,7 +124,10 @@ async def create_job(
         else:
             raise InputError(415, "send application/json or multipart/form-data")
         intake = Intake(storage, get_kernel(request), fs)
-        job, plan = await run_in_threadpool(intake.submit, params, source)
+        slots = 1
+        if params.time_budget:
+            slots = await run_in_threadpool(live_slots, backend, fs.worker_silence)
+        job, plan = await run_in_threadpool(intake.submit, params, source, slots)
         await run_in_threadpool(backend.create_job, job, plan)
         return JobPublic.from_job(job)
     except InputError as e:

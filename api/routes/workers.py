@@ -35,7 +35,7 @@ def worker_list(backend, fs) -> list[WorkerPublic]:
     for w in backend.list_workers():
         state = w.get("state", "idle")
         hb = w.get("last_heartbeat")
-        if state != "stopped" and hb is not None and now - float(hb) > 3 * fs.heartbeat + 5:
+        if state != "stopped" and hb is not None and now - float(hb) > fs.worker_silence:
             state = "lost"
         cur = list(w.get("current") or [])
         out.append(

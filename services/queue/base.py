@@ -173,3 +173,11 @@ class Backend(Protocol):
     def metrics(self) -> dict[str, Any]: ...
     def ping(self) -> bool: ...
     def close(self) -> None: ...
+
+
+def live_slots(backend: Backend, max_age: float) -> int:
+    """Task slots of the workers heard from in the last ``max_age`` seconds (at least 1):
+    what a time budget's open-ended chains are planned for."""
+    live = set(backend.live_worker_ids(max_age))
+    procs = (int(w.get("procs") or 1) for w in backend.list_workers() if w.get("id") in live)
+    return max(1, sum(procs))

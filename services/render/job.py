@@ -51,6 +51,10 @@ class RenderSettings:
     height: int | None = None
     time_budget: float | None = None
     options: dict[str, Any] = field(default_factory=dict)
+    # 0: the amounts of work given end the render. n > 0: for_time_budget made it
+    # open-ended, for a farm of n task slots: chain units (one per slot) and the
+    # bootstrap (for its share of the time) run until the deadline ends them
+    open_slots: int = 0
 
     def __post_init__(self) -> None:
         from .integrators import get  # the registry imports this module: look it up late
@@ -91,6 +95,9 @@ class Plan:
     unit_cost: list[float]
     order: list[int] | None = None  # the units' dispatch order; None: 0 .. n_units - 1
     pilot: int = 0  # auto: pilot pieces to run (kernel.run_pilot) before any other work
+    # with a deadline: the share of the time left when the bootstrap starts after which
+    # the farm drops its queued parts and normalizes with the prefix done (0: all parts)
+    bootstrap_window: float = 0.0
 
 
 class Record:
@@ -220,14 +227,26 @@ class Budget:
 
     A unit checks :meth:`over` between passes (pt, bdpt) or lockstep mutations (chains)
     and returns the work it did, which the image is normalized by. Unit 0 always does
-    its first pass or mutation, so a job never ends with no work at all."""
+    its first pass or mutation, so a job never ends with no work at all.
+
+    ``slot_share`` is the farm's running units over its running and queued ones when
+    this unit was claimed (1: nothing waits behind it); see :meth:`for_open_unit`."""
 
     start: float
     deadline: float
+    slot_share: float = 1.0
 
     def over(self, now: float | None = None) -> bool:
         return (time.time() if now is None else now) >= self.deadline
 
-    def share(self, fraction: float) -> Budget:
-        """The budget that ends after ``fraction`` of this one (separate direct light)."""
-        return Budget(self.start, self.start + fraction * (self.deadline - self.start))
+    def for_open_unit(self, now: float | None = None) -> Budget:
+        """The budget of a unit whose work outlasts any deadline (Metropolis chains):
+        its fair share of the time left, so that every planned unit runs. A plan has a
+        chain unit per slot, but the farm may have lost slots since, or the user asked
+        for more chains: run to the deadline, the first units would take all of it and
+        the farm would drop the rest, and with them their chains (for mmlt, whole path
+        lengths' worth of its per-length gains)."""
+        now = time.time() if now is None else now
+        left = max(self.deadline - now, 0.0)
+        share = min(max(self.slot_share, 0.0), 1.0)
+        return Budget(self.start, min(self.deadline, now + share * left))

@@ -9,6 +9,7 @@ and reduces in unit order reproduces the single-machine image bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,13 +102,15 @@ def choose(scene: CompiledScene, s: RenderSettings, parts: list[PilotPart]
     return chosen, plan(scene, chosen)
 
 
-def for_time_budget(scene: CompiledScene, s: RenderSettings) -> RenderSettings:
+def for_time_budget(scene: CompiledScene, s: RenderSettings, slots: int = 1) -> RenderSettings:
     """For a time budget given without spp or mpp: settings with more work than any farm
     finishes in it, so that the deadline, not a guess of this machine's speed, ends the
-    render (each unit stops there and reports the work it did)."""
+    render (each unit stops there and reports the work it did). ``slots`` is how many
+    units the farm runs at once, which open-ended chains are planned for."""
     if not s.time_budget:
         raise ValueError("for_time_budget needs settings with a time_budget")
     check_supported(scene, s)
+    s = dataclasses.replace(s, open_slots=max(1, int(slots)))
     if s.integrator == AUTO:  # choose() gives the chosen integrator its open settings
         return s
     return integrators.get(s.integrator).for_time_budget(scene, s)
@@ -188,6 +191,7 @@ def assemble(
     }
     if norm is not None:
         meta["b"] = norm.b
+        meta["bootstrap_samples"] = int(np.sum(norm.b_n))  # an open bootstrap's, as cut
     ctx = context(scene, s)
     if "auto" in (s.options or {}):
         meta["auto"] = s.options["auto"]

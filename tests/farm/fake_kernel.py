@@ -179,10 +179,10 @@ def finish_bootstrap(scene, s, parts):
     return Normalization(float(w.mean()))
 
 
-def for_time_budget(scene, s: RenderSettings) -> RenderSettings:
+def for_time_budget(scene, s: RenderSettings, slots: int = 1) -> RenderSettings:
     import dataclasses
 
-    return dataclasses.replace(s, spp=4 * 64, mpp=4.0 * 64)  # 64 units
+    return dataclasses.replace(s, spp=4 * 64, mpp=4.0 * 64, open_slots=slots)  # 64 units
 
 
 def run_unit(scene, s, unit, norm, budget=None):

@@ -373,3 +373,20 @@ def test_client_bundles_a_scene_with_its_meshes(client, tmp_path):
         fc.submit("cornell", {"integrator": "pt", "spp": 1, "width": 8, "height": 8})["scene"]
         == "cornell"
     )
+
+
+def test_a_time_budget_plans_one_chain_unit_per_live_slot(tmp_path):
+    # chains that run to the deadline are planned for the farm the API sees: 3 + 4 live
+    # slots, not the stopped worker's
+    b = MemoryBackend()
+    for wid, procs in (("a", 3), ("b", 4), ("gone", 16)):
+        b.worker_heartbeat({"id": wid, "host": wid, "procs": procs, "state": "idle"})
+    b.worker_stopped("gone")
+    app = create_app(FarmSettings(api_token=TOKEN, storage_dir=tmp_path / "store"), b)
+    with TestClient(app) as c:
+        job = {"scene": "cornell", "integrator": "mmlt", "width": 8, "height": 6}
+        budget = c.post("/v1/jobs", json=job | {"time_budget": 30}, headers=AUTH)
+        fixed = c.post("/v1/jobs", json=job | {"mpp": 4}, headers=AUTH)
+    assert budget.status_code == fixed.status_code == 201, budget.text
+    assert b.get_job(budget.json()["id"]).n_units == 7
+    assert b.get_job(fixed.json()["id"]).n_units == 2  # mmlt's 2048 chains, 1024 a unit

@@ -132,3 +132,43 @@ def test_auto_job_pilots_chooses_once_and_continues_as_the_chosen_job():
     progress = got.progress()
     assert got.state == JobState.MERGING and got.pilot_done == 3
     assert progress["tasks_done"] == progress["tasks_total"] == 3 + 1 + 2 + 1 + 2
+
+
+def test_an_open_bootstrap_is_cut_at_its_window_and_normalized_from_the_prefix(
+    make_backend, tmp_path
+):
+    # a time budget's open bootstrap (the plan's bootstrap_window): past bootstrap_until
+    # the queued ranges go, the running one finishes, and n0 reads the ranges done
+    # before the first that is not (b0, b1; b3 finished, but after a gap)
+    from mltfarm.worker.agent import WorkerAgent
+
+    b = make_backend()
+    s = Scheduler(b, FarmSettings())
+    j = Job(id=new_job_id(), n_units=2, n_bootstrap=6, created_at=time.time(),
+            settings={"integrator": "mmlt", "mpp": 4, "time_budget": 100.0},
+            bootstrap_ranges=[[i, i + 1] for i in range(6)], width=4, height=3,
+            deadline=time.time() + 100.0)  # fmt: skip
+    b.create_job(j, {"bootstrap_ranges": j.bootstrap_ranges, "n_units": 2,
+                     "unit_cost": [1.0, 1.0], "bootstrap_window": 0.1})  # fmt: skip
+    s.tick()
+    got = b.get_job(j.id)
+    assert got.state == JobState.BOOTSTRAPPING
+    assert 5.0 < got.bootstrap_until - time.time() <= 10.0  # 10 % of the time left
+    t = [b.claim("w", f"w/{i}", True) for i in range(4)]
+    assert [x.tid for x in t] == ["b0", "b1", "b2", "b3"]
+    for i in (0, 1, 3):
+        b.complete(t[i], f"r/b{i}", {}, 0.1)
+    s.tick()
+    assert b.get_job(j.id).queued == 2  # the window is still open
+    b.update_job(j.id, {"bootstrap_until": time.time() - 1.0})
+    s.tick()
+    got = b.get_job(j.id)
+    assert got.state == JobState.BOOTSTRAPPING and got.queued == 0 and got.running == 1
+    b.fail(t[2], "the worker's link was cut")  # b2 goes back to the queue, and is dropped
+    s.tick()
+    s.tick()
+    n0 = b.claim("w", "w/0", True)
+    assert isinstance(n0, ClaimedTask) and n0.tid == "n0"
+    fs = FarmSettings(storage_dir=tmp_path, kernel_module="tests.farm.fake_kernel")
+    req = WorkerAgent(b, fs, procs=1, worker_id="w")._request(n0)
+    assert req is not None and req["parts"] == ["r/b0", "r/b1"]

@@ -62,3 +62,24 @@ def test_a_superseded_attempt_is_dropped_and_said_so(tmp_path, caplog, msg, call
     assert agent.stats["stale"] == 1 and b.worker_record("A")["fenced"] == 1
     assert ex.killed == (msg is None)  # a running attempt is stopped at once
     assert b.complete(t2, "good", {}, 1.0) == Outcome.OK  # B's attempt was never disturbed
+
+
+def test_a_unit_under_a_deadline_is_told_its_share_of_the_time_left(tmp_path):
+    # 32 units on 2 slots: each claimed unit may take 1/16 of the time left, so that
+    # the farm reaches all 32 by the deadline instead of running 2 to it and dropping 30
+    b = MemoryBackend()
+    j = _job(b, n_units=32)
+    b.update_job(j.id, {"deadline": time.time() + 60.0})
+    fs = FarmSettings(storage_dir=tmp_path, kernel_module="tests.farm.fake_kernel")
+    agent = WorkerAgent(b, fs, procs=2, worker_id="A")
+    t1, t2 = b.claim("A", "A/0"), b.claim("A", "A/1")
+    assert isinstance(t1, ClaimedTask) and isinstance(t2, ClaimedTask)
+    req = agent._request(t2)
+    assert req is not None and req["budget"][2] == pytest.approx(2 / 32)
+    for _ in range(30):
+        b.complete(t1, "r", {}, 1.0)
+        t1 = b.claim("A", "A/0")
+        assert isinstance(t1, ClaimedTask)
+    # the last two: nothing waits behind them, they run to the deadline
+    req = agent._request(t1)
+    assert req is not None and req["budget"][2] == 1.0

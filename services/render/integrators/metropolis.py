@@ -42,13 +42,17 @@ class MetropolisIntegrator:
         return mlt_common.run_unit(ctx, s, unit, norm, budget)
 
     def for_time_budget(self, scene: CompiledScene, s: RenderSettings) -> RenderSettings:
-        # Enough chain units for every slot of a large farm (units nobody reached by
-        # the deadline are dropped; chains are dealt to units in a random order, so
-        # that drops no region or path length), each with more mutations than it makes.
+        # A chain unit for each of the farm's slots (at least the integrator's chains),
+        # each with more mutations than it makes, so that every chain runs to the end.
+        # More, shorter chains are worse at equal work: 32 units on 2 slots, each run
+        # for its share of 60 s, gave mmlt relMSE 0.24 (glass_mirror) and 0.028 (door)
+        # against 0.088 and 0.016 for 2 of them run for all of it.
         w, h, _ = s.resolved(scene)
         assert s.time_budget is not None
-        chains = max(s.n_chains, OPEN_CHAIN_UNITS * mlt_common.chains_per_unit(s))
-        return dataclasses.replace(s, chains=chains, mpp=OPEN_RATE * s.time_budget / (w * h))
+        chains = max(s.n_chains, s.open_slots * mlt_common.chains_per_unit(s))
+        boot = max(s.bootstrap, mlt_common.OPEN_BOOTSTRAP)  # the farm cuts it short
+        return dataclasses.replace(s, chains=chains, bootstrap=boot,
+                                   mpp=OPEN_RATE * s.time_budget / (w * h))  # fmt: skip
 
     def image(self, scene: CompiledScene, s: RenderSettings, total: UnitResult,
               norm: Normalization | None) -> np.ndarray:  # fmt: skip
@@ -75,8 +79,6 @@ class MetropolisIntegrator:
     def report(self, ctx: SceneContext) -> dict[str, Any] | None:
         return {"skipped": skip_report(ctx)}
 
-
-OPEN_CHAIN_UNITS = 32
 
 PSSMLT = MetropolisIntegrator("pssmlt", Traits(metropolis=True))
 MMLT = MetropolisIntegrator("mmlt", Traits(metropolis=True, multiplexed=True, per_length_b=True))

@@ -52,6 +52,14 @@ from .pss import (
 )  # fmt: skip
 
 BOOTSTRAP_BLOCK = 4096
+# An open-ended render (RenderSettings.open_slots) plans this many bootstrap samples in
+# parts of OPEN_BOOTSTRAP_PART, and the farm drops the parts still queued after
+# BOOTSTRAP_SHARE of the time budget: b's error is a floor the chains cannot lower, and
+# at 100k samples it was most of mmlt's (glass_mirror 64x48, 30 s: relMSE 0.11, image
+# 2.3 % dark; with 1M samples 0.0098, 0.07 % bright)
+OPEN_BOOTSTRAP = 1 << 24
+OPEN_BOOTSTRAP_PART = 8 * BOOTSTRAP_BLOCK
+BOOTSTRAP_SHARE = 0.1
 DOMAIN_RESAMPLE = 3
 DOMAIN_DIRECT = 4
 DOMAIN_STRATEGY = 5
@@ -77,6 +85,9 @@ def plan(scene: Any, s: Any) -> Plan:
     w, h, _ = s.resolved(scene)
     n_boot = max(int(s.bootstrap), 1)
     per = BOOTSTRAP_BLOCK * max(1, math.ceil(n_boot / BOOTSTRAP_BLOCK / 8))
+    window = 0.0
+    if s.open_slots:  # parts small enough that the ones running at the cut end soon
+        per, window = OPEN_BOOTSTRAP_PART, BOOTSTRAP_SHARE
     ranges = [(a, min(a + per, n_boot)) for a in range(0, n_boot, per)]
     cpu = chains_per_unit(s)
     n_units = math.ceil(s.chains / cpu)
@@ -84,14 +95,14 @@ def plan(scene: Any, s: Any) -> Plan:
     per_unit = [min(cpu, s.chains - u * cpu) for u in range(n_units)]
     cost = [float(c * per_chain) for c in per_unit]
     if not separate_direct(s, scene):
-        return Plan(ranges, n_units, cost)
+        return Plan(ranges, n_units, cost, bootstrap_window=window)
     # direct-lighting units follow the chain units, but are dispatched first: they are
     # short, and a deadline then cuts the chains, never the direct light
     total = direct_spp(s) * w * h
     per = direct_unit_samples(w * h)
     cost += [float(min(per, total - a)) for a in range(0, total, per)]
     order = [*range(n_units, len(cost)), *range(n_units)]
-    return Plan(ranges, len(cost), cost, order)
+    return Plan(ranges, len(cost), cost, order, bootstrap_window=window)
 
 
 def separate_direct(s: Any, scene: Any) -> bool:
@@ -257,9 +268,11 @@ def _finite_positive(x: np.ndarray) -> np.ndarray:
 
 
 def finish_bootstrap(scene: Any, s: Any, parts: list[Any]) -> Any:
-
+    """b and the chain starts from the bootstrap parts, which tile [0, s.bootstrap); in
+    an open-ended render, a prefix of them (the farm dropped the rest at the cut)."""
     parts = sorted(parts, key=lambda p: p.start)
-    _check_tiling(parts, int(s.bootstrap))
+    covered = sum(len(p.weights) for p in parts)
+    _check_tiling(parts, covered if s.open_slots else int(s.bootstrap))
     w = np.concatenate([np.asarray(p.weights, dtype=np.float64) for p in parts])
     est = np.concatenate([np.asarray(p.estimates, dtype=np.float64) for p in parts])
     _, _, M = s.resolved(scene)
@@ -442,11 +455,14 @@ def normalization_se(est: np.ndarray, bucket: np.ndarray, M: int, first: int = 0
 
 def run_unit(ctx: SceneContext, s: Any, unit: int, norm: Any, budget: Budget | None = None
              ) -> tuple[np.ndarray, dict[str, float]]:  # fmt: skip
-    """Run chains [unit * chains_per_unit(s), ...) for all their mutations, or until the
-    budget's deadline; units past the chains' are separate direct-lighting units."""
+    """Run chains [unit * chains_per_unit(s), ...) for all their mutations, or until
+    their share of the budget (:meth:`Budget.for_open_unit`) is over; units past the
+    chains' are separate direct-lighting units."""
     n_chain_units = math.ceil(s.chains / chains_per_unit(s))
     if unit >= n_chain_units:
         return _two_part(run_direct_unit(ctx, s, unit - n_chain_units, budget), 1)
+    if budget is not None:
+        budget = budget.for_open_unit()
     if traits(s).path_space:
         from . import mlt
 
