@@ -95,16 +95,19 @@ class Scheduler:
 
     def _bootstrap_cut(self, job: Job, now: float) -> bool:
         """Whether an open bootstrap is over: past ``bootstrap_until``, with its queued
-        ranges dropped (all but the first, if none is done or running) and none running."""
+        ranges dropped and none running. The normalization needs range 0 (the prefix
+        starts there): while it is not done (its attempt failed), nothing is dropped."""
         if not job.bootstrap_until or now < job.bootstrap_until:
             return False
+        done = self.backend.done_indices(job.id, "b")
+        if not done or done[0] != 0:
+            return False
         if job.queued:
-            keep = job.bootstrap_done + job.running == 0
-            n = self.backend.drop_queued(job.id, "b", keep_one=keep)
+            n = self.backend.drop_queued(job.id, "b")
             if n:
                 log.info("job %s: bootstrap window over, dropped %d queued ranges", job.id, n)
             job = self.backend.get_job(job.id) or job
-        return job.bootstrap_done > 0 and job.queued == 0 and job.running == 0
+        return job.queued == 0 and job.running == 0
 
     def _start(self, job: Job, state: JobState, fields: dict) -> None:
         """Enqueue the bootstrap ranges (MLT) or the units and leave ``state``."""

@@ -144,12 +144,7 @@ def test_an_open_bootstrap_is_cut_at_its_window_and_normalized_from_the_prefix(
 
     b = make_backend()
     s = Scheduler(b, FarmSettings())
-    j = Job(id=new_job_id(), n_units=2, n_bootstrap=6, created_at=time.time(),
-            settings={"integrator": "mmlt", "mpp": 4, "time_budget": 100.0},
-            bootstrap_ranges=[[i, i + 1] for i in range(6)], width=4, height=3,
-            deadline=time.time() + 100.0)  # fmt: skip
-    b.create_job(j, {"bootstrap_ranges": j.bootstrap_ranges, "n_units": 2,
-                     "unit_cost": [1.0, 1.0], "bootstrap_window": 0.1})  # fmt: skip
+    j = _open_bootstrap_job(b)
     s.tick()
     got = b.get_job(j.id)
     assert got.state == JobState.BOOTSTRAPPING
@@ -172,3 +167,41 @@ def test_an_open_bootstrap_is_cut_at_its_window_and_normalized_from_the_prefix(
     fs = FarmSettings(storage_dir=tmp_path, kernel_module="tests.farm.fake_kernel")
     req = WorkerAgent(b, fs, procs=1, worker_id="w")._request(n0)
     assert req is not None and req["parts"] == ["r/b0", "r/b1"]
+
+
+def test_a_cut_bootstrap_waits_for_its_first_range(make_backend, tmp_path):
+    from mltfarm.worker.agent import WorkerAgent
+
+    b = make_backend()
+    s = Scheduler(b, FarmSettings())
+    j = _open_bootstrap_job(b)
+    s.tick()
+    t0, t1 = b.claim("w", "w/0", True), b.claim("w", "w/1", True)
+    b.complete(t1, "r/b1", {}, 0.1)
+    b.update_job(j.id, {"bootstrap_until": time.time() - 1.0})
+    b.fail(t0, "the worker crashed")  # b0 is queued again after the cut
+    s.tick()
+    got = b.get_job(j.id)
+    assert got.state == JobState.BOOTSTRAPPING and got.queued == 5  # none dropped yet
+    # ranges run in the queue's order until b0 is done; then the rest go, and n0 comes
+    while isinstance(n0 := b.claim("w", "w/0", True), ClaimedTask) and n0.kind == "b":
+        b.complete(n0, f"r/{n0.tid}", {}, 0.1)
+        s.tick()
+    done = b.done_indices(j.id, "b")
+    assert done[:2] == [0, 1]  # (a failed b0 goes to the back: here every range ran)
+    assert isinstance(n0, ClaimedTask) and n0.tid == "n0"
+    fs = FarmSettings(storage_dir=tmp_path, kernel_module="tests.farm.fake_kernel")
+    req = WorkerAgent(b, fs, procs=1, worker_id="w")._request(n0)
+    prefix = next(i for i in range(7) if i not in done)
+    assert req is not None and req["parts"] == [f"r/b{i}" for i in range(prefix)]
+
+
+def _open_bootstrap_job(b) -> Job:
+    """An mmlt job with a time budget and 6 open bootstrap ranges (window 10 %)."""
+    j = Job(id=new_job_id(), n_units=2, n_bootstrap=6, created_at=time.time(),
+            settings={"integrator": "mmlt", "mpp": 4, "time_budget": 100.0},
+            bootstrap_ranges=[[i, i + 1] for i in range(6)], width=4, height=3,
+            deadline=time.time() + 100.0)  # fmt: skip
+    b.create_job(j, {"bootstrap_ranges": j.bootstrap_ranges, "n_units": 2,
+                     "unit_cost": [1.0, 1.0], "bootstrap_window": 0.1})  # fmt: skip
+    return j
