@@ -109,6 +109,11 @@ def test_open_ended_chains_are_one_unit_per_slot_and_fill_a_large_farm():
         for s in (small, large):
             assert s.open_slots in (2, 48)
             assert np.ceil(s.mpp * 24 * 16 / s.n_chains) > 1e4, name  # mutations per chain
+    # without a farm (mltfarm bench's auto, which fits the chosen settings to its time
+    # by a probe) the bootstrap stays as given: nothing would cut it
+    probe = kernel.integrators.get("mmlt").for_time_budget(scene, _settings("mmlt"))
+    assert probe.bootstrap == _settings("mmlt").bootstrap
+    assert kernel.plan(scene, probe).bootstrap_window == 0.0
     # pt's open plan does not depend on the farm's size
     pt = kernel.for_time_budget(scene, _settings("pt"), slots=48)
     assert (

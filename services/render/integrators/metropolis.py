@@ -50,7 +50,9 @@ class MetropolisIntegrator:
         w, h, _ = s.resolved(scene)
         assert s.time_budget is not None
         chains = max(s.n_chains, s.open_slots * mlt_common.chains_per_unit(s))
-        boot = max(s.bootstrap, mlt_common.OPEN_BOOTSTRAP)  # the farm cuts it short
+        boot = s.bootstrap  # as given for a probe-sized render (mltfarm bench's auto)
+        if s.open_slots:  # the farm cuts it at its share of the budget
+            boot = max(s.bootstrap, mlt_common.OPEN_BOOTSTRAP)
         return dataclasses.replace(s, chains=chains, bootstrap=boot,
                                    mpp=OPEN_RATE * s.time_budget / (w * h))  # fmt: skip
 
