@@ -9,6 +9,7 @@ back to the queue (``release``), so another worker picks them up at once.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import os
 import secrets
@@ -230,9 +231,9 @@ class WorkerAgent:
         (``bootstrap_until``) the ranges done before the first that is not."""
         infos = self.backend.task_infos(job.id, [f"b{i}" for i in range(job.n_bootstrap)])
         parts = [i.get("result", "") if i.get("state") == "done" else "" for i in infos]
-        if job.bootstrap_until and parts[0]:
-            return parts[: parts.index("")] if "" in parts else parts
-        if not all(parts):
+        if job.bootstrap_until:
+            parts = list(itertools.takewhile(bool, parts))
+        if not parts or not all(parts):
             raise RuntimeError("normalization started before every bootstrap part was done")
         return parts
 
