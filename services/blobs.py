@@ -3,7 +3,8 @@
 Both take and give whole values by name (``jobs/<id>/units/u3.a1.bin``, ``scenes/<hash>
 .scene``, ...). The Redis store needs no disk shared between hosts: each value is a hash
 ``ns:blob:{<job or scene>}:<name>`` of 1 MiB chunks, each compressed by Blosc2 (LZ4 after a
-byte shuffle of 8-byte words, which is where float64 films compress), plus a ``meta`` field.
+byte shuffle of 8-byte words, which is where float64 films compress; images and the
+merger's checkpoints are kept as they are), plus a ``meta`` field.
 The chunks go to a temporary key that is then renamed, so a reader sees a whole value or
 none. Every key of a job carries its ``{<job id>}`` tag (one slot on Redis Cluster), and a
 per-job index set lists them for deletion.
@@ -44,7 +45,8 @@ class BlobMissingError(FileNotFoundError):
 
 
 class Blobs(Protocol):
-    def put(self, name: str, data: bytes, fsync: bool = False) -> None: ...
+    def put(self, name: str, data: bytes, fsync: bool = False, compress: bool = True
+            ) -> None: ...  # fmt: skip
     def get(self, name: str) -> bytes: ...
     def stamp(self, name: str) -> str: ...
     def get_stamped(self, name: str) -> tuple[bytes, str]: ...
@@ -80,7 +82,9 @@ class FileBlobs:
             raise ValueError(f"path escapes the result store: {name}")
         return p
 
-    def put(self, name: str, data: bytes, fsync: bool = False) -> None:
+    def put(self, name: str, data: bytes, fsync: bool = False, compress: bool = True
+            ) -> None:  # fmt: skip
+        """``compress`` is the Redis store's (files are stored as they are)."""
         p = self.path(name)
         p.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=".tmp-" + p.name)
@@ -153,7 +157,7 @@ def _tag(name: str) -> str:
     return name
 
 
-def compress(data: bytes | bytearray | memoryview) -> list[bytes]:
+def compress_chunks(data: bytes | bytearray | memoryview) -> list[bytes]:
     view = memoryview(data)
     return [
         blosc2.compress2(
@@ -296,10 +300,14 @@ class RedisBlobs:
     def index(self, name: str) -> str:
         return f"{self.ns}:blob:{{{_tag(name)}}}:index"
 
-    def put(self, name: str, data: bytes, fsync: bool = False) -> None:
-        raw = name.endswith(RAW_SUFFIXES)
-        chunks = [bytes(data[i : i + CHUNK]) for i in range(0, len(data), CHUNK)] if raw \
-            else compress(data)  # fmt: skip
+    def put(self, name: str, data: bytes, fsync: bool = False, compress: bool = True
+            ) -> None:  # fmt: skip
+        """``compress=False``: the chunks as they are (an image is compressed already; a
+        value written often and read rarely costs more to compress than it saves)."""
+        raw = not compress or name.endswith(RAW_SUFFIXES)
+        view = memoryview(data)  # raw chunks are slices of it, not copies
+        chunks = [view[i : i + CHUNK] for i in range(0, len(view), CHUNK)] if raw \
+            else compress_chunks(data)  # fmt: skip
         meta = {"codec": "raw" if raw else "blosc2", "size": len(data), "chunks": len(chunks),
                 "stamp": secrets.token_hex(8)}  # fmt: skip
         key = self.key(name)

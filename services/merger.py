@@ -307,7 +307,11 @@ class Merger:
     def _write_checkpoint(self, job_id: str, head: bytes, prefix: Any, doomed: list[str]
                           ) -> None:  # fmt: skip
         data = head + prefix.to_bytes()
-        self.storage.write_bytes(self.storage.checkpoint_rel(job_id), data, fsync=True)
+        # Uncompressed: a checkpoint is written once per checkpoint_bytes of results and
+        # read only after a restart, and compressing a 800x500 film cost the merger 6 ms
+        # of CPU (~0.4 ms per result merged) to save 17 % of one value in Redis.
+        self.storage.write_bytes(self.storage.checkpoint_rel(job_id), data, fsync=True,
+                                 compress=False)  # fmt: skip
         self.storage.delete_many(doomed)  # only once the checkpoint that covers them is in
 
     def _settle(self, js: JobMerge, quiet: bool = False) -> None:

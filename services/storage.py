@@ -66,8 +66,9 @@ class Storage:
         return self.blobs.path(rel)
 
     # -- generic ----------------------------------------------------------------------------
-    def write_bytes(self, rel: str, data: bytes, fsync: bool = False) -> str:
-        self.blobs.put(rel, data, fsync)
+    def write_bytes(self, rel: str, data: bytes, fsync: bool = False, compress: bool = True
+                    ) -> str:  # fmt: skip
+        self.blobs.put(rel, data, fsync, compress)
         return rel
 
     def read_bytes(self, rel: str) -> bytes:

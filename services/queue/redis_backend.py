@@ -41,8 +41,10 @@ def connect(url: str, cluster: bool | None = None, decode: bool = True,
     # worker forever; the blocking reads the farm makes wait at most a few seconds.
     kw: dict[str, Any] = dict(
         decode_responses=decode, socket_connect_timeout=5, socket_timeout=30,
-        socket_keepalive=True, socket_read_size=read_size,
+        socket_read_size=read_size,
     )  # fmt: skip
+    if not url.startswith("unix://"):  # keepalive is a TCP option (a unix socket refuses it)
+        kw["socket_keepalive"] = True
     if cluster is None:
         probe = redis.Redis.from_url(url, **kw)
         try:

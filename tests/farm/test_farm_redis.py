@@ -17,7 +17,7 @@ from mltfarm.services.queue.base import ClaimedTask, QueueConfig
 from mltfarm.services.queue.redis_backend import RedisBackend
 
 from .conftest import FAKE, RedisServer
-from .farmproc import GRACE_SECONDS, TOKEN, Farm, reference, run_job
+from .farmproc import GRACE_SECONDS, TOKEN, Farm, assert_merged_once, reference, run_job
 
 pytestmark = [pytest.mark.redis, pytest.mark.timeout(300)]
 REAL = "mltfarm.services.render.kernel"
@@ -451,3 +451,24 @@ def _try_job(c, job_id):
         return c.job(job_id)
     except (ApiError, httpx.HTTPError):
         return None
+
+
+def test_a_farm_on_a_unix_socket_renders_bitwise(tmp_path, tmp_path_factory):
+    """Redis given as ``unix://``, the way a merger beside its Redis reaches it: every
+    component connects (no TCP-only client options), and the Redis result store reads
+    its values from that socket too."""
+    rs = RedisServer(tmp_path / "redis")
+    sock = tmp_path / "redis" / "r.sock"
+    rs.extra = ["--unixsocket", str(sock), "--unixsocketperm", "700"]
+    rs.start()
+    url = f"unix://{sock}?db=0"
+    farm = Farm(tmp_path, url, FAKE, lease=2.0, MLTFARM_RESULT_STORE="redis")
+    try:
+        farm.up(workers=1)
+        done, exr = run_job(farm, "tiny", {"integrator": "pt", "spp": 8, "seed": 3})
+        assert exr == reference(tmp_path_factory, FAKE, "tiny", {"integrator": "pt", "spp": 8,
+                                                                 "seed": 3})  # fmt: skip
+        assert_merged_once(done)
+    finally:
+        farm.down()
+        rs.kill()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import uuid
 
 import numpy as np
@@ -158,6 +159,9 @@ def test_restart_mid_job_loses_and_doubles_nothing(farm):
     _pump(m1, b)  # checkpoint interval 0: prefix 0..3 checkpointed, unit files deleted
     assert m1.jobs[job.id].prefix_k == 4
     assert not st.exists(b.task_info(job.id, "u0")["result"])
+    if st.root is None:  # the Redis store keeps the checkpoint as it is (the merger's CPU)
+        meta = st.blobs.r.hget(st.blobs.key(st.checkpoint_rel(job.id)), "meta")
+        assert json.loads(meta)["codec"] == "raw"
     del m1  # crash: in-memory state gone
     m2 = Merger(b, fs, fk)
     for i in range(n):

@@ -3,6 +3,7 @@ processes share no folder (each has its own MLTFARM_STORAGE_DIR, left empty)."""
 
 from __future__ import annotations
 
+import json
 import signal
 import uuid
 
@@ -60,6 +61,16 @@ def test_a_film_comes_back_bitwise_and_smaller(blobs):
     stored = sum(len(v) for k, v in blobs.r.hgetall(blobs.key("jobs/j/units/u3.a1.bin")).items()
                  if k != b"meta")  # fmt: skip
     assert stored < 0.95 * len(raw)  # the byte shuffle finds the exponents
+
+
+def test_a_value_stored_uncompressed_is_its_raw_chunks(blobs):
+    data = _film((300, 700, 3)).tobytes()  # 5 MB: 5 chunks, the last one short
+    blobs.put("jobs/j/merge/prefix.bin", data, compress=False)
+    h = blobs.r.hgetall(blobs.key("jobs/j/merge/prefix.bin"))
+    meta = json.loads(h.pop(b"meta"))
+    assert (meta["codec"], meta["size"], meta["chunks"]) == ("raw", len(data), 5)
+    assert b"".join(h[str(i).encode()] for i in range(5)) == data
+    assert blobs.get("jobs/j/merge/prefix.bin") == data
 
 
 def test_values_are_read_straight_from_the_socket(blobs):
@@ -133,7 +144,7 @@ def test_a_read_broken_mid_reply_falls_back_and_drops_the_connection(blobs, monk
 
 def test_decoding_refuses_chunks_that_do_not_fill_the_value():
     data = np.random.default_rng(3).integers(0, 256, 2 * CHUNK + 7, dtype=np.uint8).tobytes()
-    chunks = blobs_mod.compress(data)
+    chunks = blobs_mod.compress_chunks(data)
     assert blobs_mod.decompress(chunks, len(data)) == data
     with pytest.raises(ValueError):
         blobs_mod.decompress(chunks[:-1], len(data))  # a chunk short
