@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 TOKEN = "bench-token"
+MITSUBA = "mitsuba"  # budget: Mitsuba 3 PT at the same budget, beside our integrators
 
 
 def _free_port() -> int:
@@ -181,6 +182,9 @@ def bench_budget(a) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="mltfarm-bench-"))
     try:
         for integ in a.integrators:
+            if integ == MITSUBA:
+                rows[integ] = _mitsuba_budget(a, T, tmp, score)
+                continue
             p = RenderParams(integrator=integ, time_budget=T, seed=a.seed, **size)
             r = render_local(a.scene, p, tmp / f"{integ}.exr", workers=2)
             work = r.counts.get("mutations") or r.counts.get("samples")
@@ -199,6 +203,24 @@ def bench_budget(a) -> dict:
     return {"seconds": T, "rows": rows, "target": "every ratio within 0.95 .. 1.05"}
 
 
+def _mitsuba_budget(a, T: float, tmp: Path, score: Any) -> dict:
+    """Mitsuba 3 PT (llvm_ad_rgb) on the exported scene for the same budget, in this
+    run: its spp is fit to T from a timed 16-spp render, so its wall is near T, not at."""
+    from mltfarm.services.bench.speed import _mitsuba_for_budget
+    from mltfarm.services.render import imageio
+
+    if a.width is None or a.height is None:
+        raise SystemExit("budget --integrators mitsuba needs --width and --height")
+    img, wall, work = _mitsuba_for_budget((a.width, a.height), T, a.scene)
+    row = {"local_seconds": wall, "local_ratio": wall / T, "local_units": [1, 1],
+           "local_work": work, "chosen": MITSUBA}  # fmt: skip
+    if score is not None:
+        exr = tmp / "mitsuba.exr"
+        imageio.write_exr(str(exr), img)
+        row.update(score(exr))
+    return row
+
+
 def _farm_budget(a, rows: dict[str, dict], T: float, size: dict) -> None:
     """The same jobs on a farm of processes, from submit to done, into rows."""
     from mltfarm.api.client import FarmClient
@@ -211,7 +233,7 @@ def _farm_budget(a, rows: dict[str, dict], T: float, size: dict) -> None:
         c = FarmClient(api, TOKEN)
         warm = c.submit(a.scene, {"spp": 1, "width": 16, "height": 16})  # workers compile/load
         c.wait(warm["id"], poll=0.2)
-        for integ in a.integrators:
+        for integ in [i for i in a.integrators if i != MITSUBA]:
             t0 = time.perf_counter()
             job = c.submit(a.scene, {"integrator": integ, "time_budget": T, "seed": a.seed,
                                      **size})  # fmt: skip
@@ -222,6 +244,8 @@ def _farm_budget(a, rows: dict[str, dict], T: float, size: dict) -> None:
     print(f"{'integrator':10s} {'local s':>8s} {'ratio':>6s} {'units':>10s} "
           f"{'farm s':>8s} {'ratio':>6s}")  # fmt: skip
     for integ, row in rows.items():
+        if integ == MITSUBA:
+            continue
         units = f"{row['local_units'][0]}/{row['local_units'][1]}"
         print(f"{integ:10s} {row['local_seconds']:8.2f} {row['local_ratio']:6.3f} {units:>10s} "
               f"{row['farm_seconds']:8.2f} {row['farm_ratio']:6.3f}")  # fmt: skip
@@ -250,7 +274,7 @@ def _scorer(a) -> Any:
 def _print_equal_time(rows: dict[str, dict], a, T: float) -> None:
     """Equal time by the deadline: each render's error and its ratio to the best fixed
     integrator's (auto's choice is named; auto is never its own best)."""
-    fixed = {k: r["relmse_corrected"] for k, r in rows.items() if k != "auto"}
+    fixed = {k: r["relmse_corrected"] for k, r in rows.items() if k not in ("auto", MITSUBA)}
     best = min(fixed, key=fixed.__getitem__) if fixed else None
     print(f"\nequal time by the deadline: {a.scene} {a.width}x{a.height}, --time {T:g}, "
           f"seed {a.seed}; relMSE less the reference floor")  # fmt: skip
@@ -534,7 +558,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_farm", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("which", choices=["overhead", "scaling", "merge", "api", "budget", "all"])
-    ap.add_argument("--integrators", nargs="+", default=["pt", "bdpt", "pssmlt", "mmlt", "mlt"])
+    ap.add_argument(
+        "--integrators",
+        nargs="+",
+        default=["pt", "bdpt", "pssmlt", "mmlt", "mlt"],
+        help="budget: also auto, and mitsuba (Mitsuba 3 PT at the same budget)",
+    )
     ap.add_argument("--scene", default="cornell")
     ap.add_argument("--integrator", default="pt")
     ap.add_argument("--spp", type=int, default=96)

@@ -163,3 +163,44 @@ def test_auto_on_the_local_farm_is_bitwise_for_any_worker_count(tmp_path):
     assert "mlt:caustic" not in report["pruned"]  # glass and a mirror: caustics exist
     line = summary_line(a)
     assert line.startswith(f"auto chose {report['chosen']} (estimated relMSE")
+
+
+def test_a_sole_candidate_runs_no_pilot_and_renders_as_itself(tmp_path):
+    """An environment light leaves only pt: its pilot pieces do no work, and the job is
+    the pt render of the same settings, pixel for pixel (the EXR metadata say auto)."""
+    src = "tests/reference/rough.xml"
+    rough = kernel.load_job_scene(src)
+    s, parts = _pilot(rough, width=24, height=16, spp=4, seed=2)
+    assert pilot.candidates(_analysis(rough, s))[0] == ["pt"]
+    assert all(p.passes == 0 and p.cost == 0.0 for p in parts)
+    assert {k for p in parts for k in p.counts} == {"pruned", "sole"}
+    chosen, _ = kernel.choose(rough, s, parts)
+    assert (chosen.integrator, chosen.spp) == ("pt", 4)
+    assert chosen.options["auto"]["sole"].startswith("the only candidate")
+    timed, _ = kernel.choose(rough, dataclasses.replace(s, time_budget=20.0), parts)
+    assert timed.integrator == "pt" and timed.spp > 1000  # open-ended: the deadline ends it
+    p = RenderParams(integrator="auto", spp=4, width=24, height=16, seed=2)
+    a = render_local(src, p, tmp_path / "auto.exr", workers=1)
+    b = render_local(src, p.model_copy(update={"integrator": "pt"}), tmp_path / "pt.exr",
+                     workers=1)  # fmt: skip
+    assert imageio.read_exr(a.exr)[0].tobytes() == imageio.read_exr(b.exr)[0].tobytes()
+    assert summary_line(a).startswith("auto chose pt (the only candidate")
+
+
+def test_without_a_pt_estimate_the_job_still_costs_its_spp_of_pt():
+    """egg prunes pt (a spot light through glass): without a time budget the job is
+    still sized as what s.spp samples per pixel of pt cost, by pt's weight per sample
+    (a budget of 0 made the chosen integrator render 1 spp or 1 mpp)."""
+    egg = kernel.load_job_scene("egg")
+    s, parts = _pilot(egg, width=32, height=32, spp=16, seed=1)
+    chosen, _ = kernel.choose(egg, s, parts)
+    report = chosen.options["auto"]
+    assert "pt" not in report["candidates"]
+    assert report["budget_core_seconds"] == pytest.approx(
+        16 * 32 * 32 * pilot.COST_WEIGHTS["pt"]["samples"], rel=1e-12
+    )
+    per = report["candidates"][chosen.integrator]["cost_per_work"]
+    amount = chosen.mpp if chosen.integrator in ("pssmlt", "mmlt", "mlt") else chosen.spp
+    fixed = report["candidates"][chosen.integrator]["setup_cost"]
+    expect = (report["budget_core_seconds"] - fixed) / per / (32 * 32)
+    assert amount > 1 and amount == pytest.approx(max(1.0, expect), rel=0.05, abs=0.5)

@@ -301,13 +301,16 @@ def equal_time_table(budgets: list[float], workers: int, res: tuple[int, int], r
     return rows
 
 
-def _mitsuba_for_budget(res: tuple[int, int], seconds: float) -> tuple[np.ndarray, float, float]:
+def _mitsuba_for_budget(res: tuple[int, int], seconds: float, scene: str = "door"
+                        ) -> tuple[np.ndarray, float, float]:  # fmt: skip
+    """Mitsuba 3 PT of ``scene`` at ``res`` with its spp fit to ``seconds`` from a timed
+    16-spp render: (image, wall seconds, samples)."""
     from .references import export_for_mitsuba, mitsuba_renders, mitsuba_variant
 
     if mitsuba_variant() is None:
         raise RuntimeError("Mitsuba 3 llvm_ad_rgb unavailable")
     with tempfile.TemporaryDirectory() as tmp:
-        xml = export_for_mitsuba("door", Path(tmp), *res)
+        xml = export_for_mitsuba(scene, Path(tmp), *res)
         _, t16 = mitsuba_renders(xml, 16, [0])
         spp = max(16, int(16 / max(t16, 1e-6) * seconds))
         imgs, wall = mitsuba_renders(xml, spp, [1])

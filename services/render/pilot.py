@@ -17,7 +17,8 @@ the farm does. The weights turn counts into estimated core-seconds; refit them w
 
 The pilot's own samples are not kept: the main run is a fresh render of the chosen
 integrator (keeping pt/bdpt pieces would be unbiased but the pieces are at the pilot's
-resolution).
+resolution). When the analysis leaves one candidate (an environment light leaves only
+pt), there is nothing to choose: the pieces do no work and the main run gets their time.
 """
 
 from __future__ import annotations
@@ -118,6 +119,8 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
     img = np.zeros((ph, pw, 3))
     if name not in names:
         return PilotPart(piece, img, 0.0, 0.0, 0.0, 0.0, 0, {"pruned": 1.0})
+    if len(names) == 1:  # nothing to choose between: the main run gets the pilot's share
+        return PilotPart(piece, img, 0.0, 0.0, 0.0, 0.0, 0, {"sole": 1.0})
     integ = integrators.get(name)
     target = piece_target(PIECES * len(names), s)
     setup: dict[str, float] = {}
@@ -225,6 +228,12 @@ def choose(context: Context, scene: CompiledScene, s: RenderSettings,
     """The chosen integrator's settings for the rest of the job, with the report of the
     choice in ``options["auto"]``."""
     names, pruned = candidates(a)
+    if len(names) == 1:
+        report: dict[str, Any] = {"chosen": names[0], "candidates": {}, "pruned": pruned,
+                                  "excluded": {},
+                  "sole": "the only candidate the analysis leaves: no pilot ran",
+                  "pilot": {"pieces": 0, "cost_core_seconds": 0.0}}  # fmt: skip
+        return _chosen_settings(scene, s, names[0], a, None, 0.0, report)
     parts = sorted(parts, key=lambda p: p.piece)  # as the farm finished them: any order
     index = {n: i for i, n in enumerate(integrators.names())}
     by = {n: [p for p in parts if p.piece // PIECES == index[n]] for n in names}
@@ -286,11 +295,12 @@ def _main_bootstrap(s: RenderSettings, name: str) -> int:
 
 def _budget(s: RenderSettings, est: dict[str, _Estimate], n_pix: int) -> float:
     """The main run's counted work: the rest of a time budget, or what ``s.spp``
-    samples per pixel of the path tracer cost."""
+    samples per pixel of the path tracer cost (by its pilot, else by its weight per
+    sample: pt pruned or dark must not make the job free)."""
     if s.time_budget:
         return (1.0 - PILOT_SHARE) * s.time_budget * NOMINAL_WORKERS
     pt = est.get("pt")
-    per_sample = pt.per_work if pt is not None else COST_WEIGHTS["pt"]["rays"] * 4
+    per_sample = pt.per_work if pt is not None else cost({"samples": 1.0}, "pt")
     return float(s.spp * n_pix * per_sample)
 
 
@@ -298,16 +308,20 @@ def _chosen_settings(scene: CompiledScene, s: RenderSettings, name: str, a: Scen
                      e: _Estimate | None, budget: float, report: dict[str, Any]
                      ) -> RenderSettings:  # fmt: skip
     """With a time budget, the chosen integrator's open-ended settings (the deadline
-    ends the render); without, the work its counted cost per sample or mutation buys."""
+    ends the render); without, the work its counted cost per sample or mutation buys,
+    or (no estimate: the sole candidate, or no piece found light) the job's own spp or
+    mpp."""
     integ = integrators.get(name)
     opts = candidate_options(name, a, s.options)
     opts["auto"] = report
     base = dataclasses.replace(s, integrator=name, options=opts)
     if s.time_budget:
         return integ.for_time_budget(scene, base)
+    if e is None:
+        return base
     w, h, _ = s.resolved(scene)
-    per = e.per_work if e is not None else COST_WEIGHTS["pt"]["rays"] * 4
-    room = max(budget - (e.fixed if e else 0.0) * _main_bootstrap(s, name), 0.0)
+    per = e.per_work
+    room = max(budget - e.fixed * _main_bootstrap(s, name), 0.0)
     amount = room / max(per, 1e-300) / (w * h)
     if integ.traits.metropolis:
         return dataclasses.replace(base, mpp=max(1.0, round(amount, 3)))

@@ -149,7 +149,9 @@ export function mount(root, { id }) {
       h("tbody", {}, ranked.map(([n, c]) => h("tr", { class: n === a.chosen ? "chosen" : "" }, h("td", {}, n), h("td", { class: "num" }, number(c.rel_mse, 3)), h("td", { class: "num" }, number(c.rel_mse / best, 3))))),
     );
     const left = Object.entries({ ...(a.pruned || {}), ...(a.excluded || {}) }).map(([k, why]) => [k, why]);
-    fill(auto, h("h2", {}, "Auto"), h("p", { id: "auto-chosen" }, "Chose ", h("strong", {}, a.chosen)), table, left.length ? keyValues(left, "auto-pruned") : null);
+    // a sole candidate (the analysis left one) has no estimates: say why instead
+    const why = a.sole ? ` (${a.sole})` : "";
+    fill(auto, h("h2", {}, "Auto"), h("p", { id: "auto-chosen" }, "Chose ", h("strong", {}, a.chosen), why), ranked.length ? table : null, left.length ? keyValues(left, "auto-pruned") : null);
   }
 
   function keyValues(rows, tid) {
