@@ -229,10 +229,10 @@ def choose(context: Context, scene: CompiledScene, s: RenderSettings,
     choice in ``options["auto"]``."""
     names, pruned = candidates(a)
     if len(names) == 1:
+        sole = "the only candidate the analysis leaves: no pilot ran"
         report: dict[str, Any] = {"chosen": names[0], "candidates": {}, "pruned": pruned,
-                                  "excluded": {},
-                  "sole": "the only candidate the analysis leaves: no pilot ran",
-                  "pilot": {"pieces": 0, "cost_core_seconds": 0.0}}  # fmt: skip
+                                  "excluded": {}, "sole": sole,
+                                  "pilot": {"pieces": 0, "cost_core_seconds": 0.0}}  # fmt: skip
         return _chosen_settings(scene, s, names[0], a, None, 0.0, report)
     parts = sorted(parts, key=lambda p: p.piece)  # as the farm finished them: any order
     index = {n: i for i, n in enumerate(integrators.names())}
