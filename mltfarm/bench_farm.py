@@ -173,10 +173,14 @@ def bench_budget(a) -> dict:
     the call to the written EXR) and on a farm of processes (from submit to done), and
     the work done; the goal is every wall within 5 % of T."""
     from mltfarm.local import render_local
+    from mltfarm.services.bench import overrides
     from mltfarm.services.jobs import RenderParams
 
     T = a.seconds
     size = {"width": a.width, "height": a.height}
+    sets = overrides(a.set)  # the local farm only: a farm job takes what users may give
+    if sets and not a.local_only:
+        raise SystemExit("budget --set needs --local-only (the API takes user settings only)")
     rows: dict[str, dict] = {}
     score = _scorer(a) if a.references else None
     tmp = Path(tempfile.mkdtemp(prefix="mltfarm-bench-"))
@@ -186,7 +190,7 @@ def bench_budget(a) -> dict:
                 rows[integ] = _mitsuba_budget(a, T, tmp, score)
                 continue
             p = RenderParams(integrator=integ, time_budget=T, seed=a.seed, **size)
-            r = render_local(a.scene, p, tmp / f"{integ}.exr", workers=2)
+            r = render_local(a.scene, p, tmp / f"{integ}.exr", workers=2, overrides=sets)
             work = r.counts.get("mutations") or r.counts.get("samples")
             auto = (r.job.settings.get("options") or {}).get("auto") or {}
             rows[integ] = {"local_seconds": r.wall_seconds, "local_ratio": r.wall_seconds / T,
@@ -589,6 +593,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--references", help="budget: score each local EXR against the bench "
                     "reference in this folder (mltfarm bench --build-references)")  # fmt: skip
     ap.add_argument("--local-only", action="store_true", help="budget: skip the process farm")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="budget: a kernel setting for every local render, as mltfarm bench's "
+                         "--set (options.chains_per_unit=4096)")  # fmt: skip
     a = ap.parse_args(argv)
     # SIGTERM (timeout(1), CI) unwinds through the farms' cleanup: the processes they start
     # are in sessions of their own and would outlive an abrupt exit, holding its pipes.

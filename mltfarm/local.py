@@ -4,6 +4,7 @@ core. The EXR it writes is bitwise identical to what the farm produces for the s
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import tempfile
@@ -41,16 +42,22 @@ class LocalResult:
 
 
 def prepare(kernel: Kernel, source: str | Path, params: RenderParams, fs: FarmSettings,
-            workers: int | None = None) -> tuple[Any, Any, Any]:  # fmt: skip
+            workers: int | None = None, overrides: dict[str, Any] | None = None
+            ) -> tuple[Any, Any, Any]:  # fmt: skip
     """Load the scene, check limits, and build kernel settings and the plan.
 
     With a time budget and neither spp nor mpp given, the plan holds more work than
     fits (``for_time_budget``) and the deadline ends the render; with either given,
-    the deadline is only a guard.
+    the deadline is only a guard. ``overrides``: kernel settings beyond what users may
+    give (benchmarks' ``--set``, as ``services.bench.overrides`` parses them), applied
+    before the plan; ``options`` is merged into the settings' options.
     """
     scene = kernel.load_job_scene(source)
     check_limits(params, scene.width, scene.height, fs)
     s = kernel.RenderSettings.from_dict(params.to_settings_dict())
+    if overrides:
+        extra = dict(overrides)
+        s = dataclasses.replace(s, options={**s.options, **extra.pop("options", {})}, **extra)
     if params.time_budget and not ({"spp", "mpp"} & params.model_fields_set):
         s = kernel.for_time_budget(scene, s, workers or os.cpu_count() or 1)
     return scene, s, kernel.plan(scene, s)
@@ -70,6 +77,7 @@ def render_local(
     on_progress: Callable[[Job], None] | None = None,
     poll: float = 0.2,
     on_status: Callable[[str], None] | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> LocalResult:
     """Render one job on an embedded farm. ``on_status`` hears what takes time before the
     first task: compiling the render kernels (the first run after an install or upgrade)
@@ -82,7 +90,7 @@ def render_local(
     t0 = time.perf_counter()
     t0_wall = time.time()
     say = on_status or (lambda _msg: None)
-    scene, s, plan = prepare(kernel, source, params, fs, workers)
+    scene, s, plan = prepare(kernel, source, params, fs, workers, overrides)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".mltfarm-", dir=out.parent))

@@ -122,6 +122,24 @@ def test_open_ended_chains_are_one_unit_per_slot_and_fill_a_large_farm():
     )
 
 
+def test_a_benchs_kernel_overrides_reach_the_plan():
+    """``bench_farm budget --set``: a setting users may not give (the chain width) goes
+    into the kernel settings before the open plan is made, and the plan follows it."""
+    from mltfarm.services.jobs import RenderParams
+    from mltfarm.services.settings import FarmSettings
+
+    from mltfarm.local import prepare
+
+    p = RenderParams(integrator="mmlt", time_budget=30.0, width=24, height=16, seed=1)
+    _, plain, plain_plan = prepare(kernel, "cornell", p, FarmSettings(), workers=2)
+    _, wide, wide_plan = prepare(kernel, "cornell", p, FarmSettings(), workers=2,
+                                 overrides={"options": {"chains_per_unit": 4096}})  # fmt: skip
+    assert wide.options["chains_per_unit"] == 4096 and "chains_per_unit" not in plain.options
+    cpu = kernel.integrators.get("mmlt").traits.chains_per_unit
+    assert (plain.n_chains, wide.n_chains) == (2 * cpu, 2 * 4096)  # one unit per slot
+    assert plain_plan.n_units == wide_plan.n_units == 2
+
+
 def test_an_open_unit_takes_one_round_of_the_time_left():
     b = Budget(start=0.0, deadline=100.0, slot_share=2 / 32)
     assert b.for_open_unit(now=36.0) == Budget(0.0, 36.0 + 64.0 / 16)  # its share, taken
