@@ -185,8 +185,8 @@ def describe_auto(auto: dict[str, Any]) -> str:
     cands = auto.get("candidates") or {}
     ranked = sorted(cands.items(), key=lambda kv: kv[1]["rel_mse"])
     est = ", ".join(f"{n} {c['rel_mse']:.3g}" for n, c in ranked)
-    why = auto.get("sole") or f"estimated relMSE at this budget: {est}"
-    lines = [f"auto chose {auto.get('chosen')} ({why})"]
+    reason = auto.get("sole") or f"estimated relMSE at this budget: {est}"
+    lines = [f"auto chose {auto.get('chosen')} ({reason})"]
     for what, why in {**(auto.get("pruned") or {}), **(auto.get("excluded") or {})}.items():
         lines.append(f"  not {what}: {why}")
     return "\n".join(lines)
