@@ -11,12 +11,15 @@ import contextlib
 import json
 import multiprocessing as mp
 import os
+import signal
 import time
 import traceback
 from collections import OrderedDict
+from multiprocessing import resource_tracker
 from typing import Any
 
 SCENE_CACHE = 4
+_STOP_SIGNALS = {signal.SIGTERM, signal.SIGINT}  # the worker decides when an executor stops
 
 
 def _fatal_types(kernel) -> tuple[type[BaseException], ...]:
@@ -119,12 +122,13 @@ class TaskRunner:
 
 
 def _child_main(conn, storage: dict[str, Any], kernel_module: str) -> None:
-    import signal
-
     # The parent decides when we stop (a process-group SIGTERM must not kill a running task
     # before the worker could hand it back); if the parent dies, we go too.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    # the parent started us with both blocked (see Executor.start): what arrived while we
+    # started is pending, and is now discarded as ignored
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
     parent = os.getppid()
 
     def watchdog() -> None:
@@ -167,7 +171,19 @@ class Executor:
         self.proc = self.ctx.Process(
             target=_child_main, args=(child, self.storage, self.kernel_module), daemon=True
         )
-        self.proc.start()
+        # The child ignores SIGTERM and SIGINT only once its interpreter has started and
+        # imported us: a process-group SIGTERM to the worker (a graceful stop) in that
+        # window killed an executor started for the next task, and the task failed instead
+        # of finishing. A blocked signal stays blocked across the spawn's exec, so the
+        # child starts with them blocked (this thread's mask only: the worker's main
+        # thread still takes its SIGTERM). The spawn starts multiprocessing's resource
+        # tracker the first time, which unblocks both afterwards: start it first.
+        resource_tracker.ensure_running()
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            self.proc.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
         child.close()
         self.conn = parent
 

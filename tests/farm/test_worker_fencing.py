@@ -13,6 +13,7 @@ from mltfarm.services.queue.memory import MemoryBackend
 from mltfarm.services.settings import FarmSettings
 from mltfarm.worker.agent import WorkerAgent
 
+from .conftest import FAKE
 from .test_queue_contract import _job
 
 
@@ -83,3 +84,26 @@ def test_a_unit_under_a_deadline_is_told_its_share_of_the_time_left(tmp_path):
     # the last two: nothing waits behind them, they run to the deadline
     req = agent._request(t1)
     assert req is not None and req["budget"][2] == 1.0
+
+
+def test_an_executor_survives_a_sigterm_while_it_starts(tmp_path):
+    """A graceful stop (SIGTERM to the worker's process group) can arrive while an
+    executor is being started for the next task (after a cancel killed the last one).
+    The child starts with SIGTERM blocked, so it lives on and becomes ready; the worker
+    alone decides when it stops. (Unblocked, the signal killed it within its start-up.)"""
+    import os
+    import signal
+
+    from mltfarm.worker.executor import Executor
+
+    ex = Executor({"kind": "file", "root": str(tmp_path)}, FAKE)
+    ex.start()
+    try:
+        os.kill(ex.proc.pid, signal.SIGTERM)  # at once: the child's interpreter is starting
+        ready = ex.wait_ready(60)
+        assert "ready" in ready and ex.proc.is_alive()
+        os.kill(ex.proc.pid, signal.SIGTERM)  # and once it runs, SIGTERM is ignored
+        time.sleep(0.5)
+        assert ex.proc.is_alive()
+    finally:
+        ex.kill()
