@@ -210,12 +210,12 @@ def bench_budget(a) -> dict:
 def _mitsuba_budget(a, T: float, tmp: Path, score: Any) -> dict:
     """Mitsuba 3 PT (llvm_ad_rgb) on the exported scene for the same budget, in this
     run: its spp is fit to T from a timed 16-spp render, so its wall is near T, not at."""
-    from mltfarm.services.bench.speed import _mitsuba_for_budget
+    from mltfarm.services.bench.speed import mitsuba_for_budget
     from mltfarm.services.render import imageio
 
     if a.width is None or a.height is None:
         raise SystemExit("budget --integrators mitsuba needs --width and --height")
-    img, wall, work = _mitsuba_for_budget((a.width, a.height), T, a.scene)
+    img, wall, work = mitsuba_for_budget((a.width, a.height), T, a.scene)
     row = {"local_seconds": wall, "local_ratio": wall / T, "local_units": [1, 1],
            "local_work": work, "chosen": MITSUBA}  # fmt: skip
     if score is not None:

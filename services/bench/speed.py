@@ -282,7 +282,7 @@ def equal_time_table(budgets: list[float], workers: int, res: tuple[int, int], r
         for b in budgets:
             for integ in integrators:
                 if integ == "mitsuba":
-                    img, wall, work = _mitsuba_for_budget(res, b)
+                    img, wall, work = mitsuba_for_budget(res, b)
                 else:
                     s = kernel.RenderSettings(integrator=integ, seed=1, width=res[0],
                                               height=res[1])  # fmt: skip
@@ -301,7 +301,7 @@ def equal_time_table(budgets: list[float], workers: int, res: tuple[int, int], r
     return rows
 
 
-def _mitsuba_for_budget(res: tuple[int, int], seconds: float, scene: str = "door"
+def mitsuba_for_budget(res: tuple[int, int], seconds: float, scene: str = "door"
                         ) -> tuple[np.ndarray, float, float]:  # fmt: skip
     """Mitsuba 3 PT of ``scene`` at ``res`` with its spp fit to ``seconds`` from a timed
     16-spp render: (image, wall seconds, samples)."""
