@@ -299,12 +299,19 @@ class Job:
     def terminal(self) -> bool:
         return self.state in TERMINAL
 
-    def slot_share(self) -> float:
+    def slot_share(self, slots: int = 1) -> float:
         """The share of the time left that a unit claimed now may take if its work
         outlasts the deadline (the render kernel's ``Budget.for_open_unit``): one round
-        of the running units, this one included, out of all that are still to end."""
+        of the units that run at once, this one included, out of all that are still to
+        end. At once means the running ones, or as many as the farm's ``slots`` if that
+        is more: the first unit of a job is claimed while the others still wait for the
+        slots beside it, which take them a moment later. (Counting only the running
+        ones gave that first unit half the time on 2 slots, and its slot sat idle for
+        the rest: a quarter of an open mlt render's chain work.) Other jobs' units are
+        not counted: a farm shared with them drops this job's last units instead."""
         running = max(self.running, 1)
-        return running / (running + max(self.queued, 0))
+        units = running + max(self.queued, 0)
+        return min(units, max(running, slots)) / units
 
     def progress(self, now: float | None = None) -> dict[str, Any]:
         """Tasks and mutations (or samples) done out of total, and an ETA in seconds."""

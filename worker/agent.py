@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from mltfarm.services.queue.base import TRANSIENT, Backend, ClaimedTask, Outcome
+from mltfarm.services.queue.base import TRANSIENT, Backend, ClaimedTask, Outcome, live_slots
 from mltfarm.services.settings import FarmSettings
 from mltfarm.services.storage import Storage
 
@@ -223,7 +223,8 @@ class WorkerAgent:
             req.update(op="unit", unit=t.index, norm=job.norm or None)
             if job.deadline:  # a time budget: the unit stops at the deadline
                 start = float(job.started_at or job.created_at)
-                req["budget"] = [start, float(job.deadline), job.slot_share()]
+                slots = max(live_slots(self.backend, self.settings.worker_silence), self.procs)
+                req["budget"] = [start, float(job.deadline), job.slot_share(slots)]
         return req
 
     def _bootstrap_parts(self, job: Any) -> list[str]:

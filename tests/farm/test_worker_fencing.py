@@ -86,6 +86,26 @@ def test_a_unit_under_a_deadline_is_told_its_share_of_the_time_left(tmp_path):
     assert req is not None and req["budget"][2] == 1.0
 
 
+def test_a_jobs_first_unit_counts_the_slots_that_take_the_others(tmp_path):
+    # 2 units on a worker of 2 slots: the first is claimed while the second still waits
+    # for the slot beside it, a moment away, so both run to the deadline; had the farm
+    # one slot, the first would take half the time and leave the rest to the second
+    b = MemoryBackend()
+    j = _job(b, n_units=2)
+    b.update_job(j.id, {"deadline": time.time() + 60.0})
+    fs = FarmSettings(storage_dir=tmp_path, kernel_module="tests.farm.fake_kernel")
+    two, one = (WorkerAgent(b, fs, procs=n, worker_id=f"W{n}") for n in (2, 1))
+    t1 = b.claim("W2", "W2/0")
+    assert isinstance(t1, ClaimedTask)
+    req = two._request(t1)
+    assert req is not None and req["budget"][2] == 1.0
+    req = one._request(t1)
+    assert req is not None and req["budget"][2] == pytest.approx(0.5)
+    two._heartbeat_once()  # a live 2-slot worker elsewhere: the 1-slot one counts it
+    req = one._request(t1)
+    assert req is not None and req["budget"][2] == 1.0
+
+
 def test_an_executor_survives_a_sigterm_while_it_starts(tmp_path):
     """A graceful stop (SIGTERM to the worker's process group) can arrive while an
     executor is being started for the next task (after a cancel killed the last one).
