@@ -189,18 +189,71 @@ def test_a_sole_candidate_runs_no_pilot_and_renders_as_itself(tmp_path):
 
 def test_without_a_pt_estimate_the_job_still_costs_its_spp_of_pt():
     """egg prunes pt (a spot light through glass): without a time budget the job is
-    still sized as what s.spp samples per pixel of pt cost, by pt's weight per sample
+    still sized as what s.spp samples per pixel of pt cost, by pilot.PT_SAMPLE_COST
     (a budget of 0 made the chosen integrator render 1 spp or 1 mpp)."""
     egg = kernel.load_job_scene("egg")
-    s, parts = _pilot(egg, width=32, height=32, spp=16, seed=1)
+    s, parts = _pilot(egg, width=32, height=32, spp=64, seed=1)
     chosen, _ = kernel.choose(egg, s, parts)
     report = chosen.options["auto"]
     assert "pt" not in report["candidates"]
     assert report["budget_core_seconds"] == pytest.approx(
-        16 * 32 * 32 * pilot.COST_WEIGHTS["pt"]["samples"], rel=1e-12
+        64 * 32 * 32 * pilot.PT_SAMPLE_COST, rel=1e-12
     )
     per = report["candidates"][chosen.integrator]["cost_per_work"]
     amount = chosen.mpp if chosen.integrator in ("pssmlt", "mmlt", "mlt") else chosen.spp
     fixed = report["candidates"][chosen.integrator]["setup_cost"]
     expect = (report["budget_core_seconds"] - fixed) / per / (32 * 32)
     assert amount > 1 and amount == pytest.approx(max(1.0, expect), rel=0.05, abs=0.5)
+
+
+def test_a_long_budgets_pilot_does_the_capped_work(monkeypatch):
+    """The pilot takes PILOT_SHARE of a time budget up to PILOT_MAX_CORE_SECONDS: a
+    budget past the cap gets the same pieces (bytes and all) and gives the main run the
+    rest; one under it gets its share. (The cap is lowered so that the test is quick.)"""
+    monkeypatch.setattr(pilot, "PILOT_MAX_CORE_SECONDS", 3.0)
+    scene = kernel.load_job_scene("cornell")
+
+    def pilot_at(budget):
+        s, parts = _pilot(scene, width=32, height=24, seed=3, time_budget=budget)
+        return s, parts, kernel.choose(scene, s, parts)[0].options["auto"]
+
+    _, short, r_short = pilot_at(5.0)  # its share, 1 core-second, is under the cap
+    _, mid, r_mid = pilot_at(60.0)
+    _, long, r_long = pilot_at(3600.0)
+    cost = {k: sum(p.cost for p in ps) for k, ps in (("short", short), ("mid", mid),
+                                                       ("long", long))}  # fmt: skip
+    assert [p.image.tobytes() for p in mid] == [p.image.tobytes() for p in long]
+    assert [p.passes for p in mid] == [p.passes for p in long]
+    assert cost["short"] < 0.5 * cost["mid"]
+    # every piece stops at the first pass past its target: the pilot ends near the cap
+    assert 3.0 <= cost["mid"] < 3.0 + sum(p.cost / max(p.passes, 1) for p in mid)
+    assert r_long["budget_core_seconds"] == pytest.approx(3600.0 * 2 - 3.0, rel=1e-12)
+    assert r_short["budget_core_seconds"] == pytest.approx(5.0 * 2 * 0.9, rel=1e-12)
+    assert r_mid["budget_core_seconds"] == pytest.approx(60.0 * 2 - 3.0, rel=1e-12)
+
+
+def test_an_open_ended_renders_bootstrap_is_its_share_of_the_budget():
+    """An open-ended farm render (a time budget, no spp or mpp) runs its bootstrap for
+    BOOTSTRAP_SHARE of the time, so the pilot prices b's error at that many samples, not
+    at ``s.bootstrap``; a render of fixed work still gets ``s.bootstrap``."""
+    scene = kernel.load_job_scene("door")
+    s, parts = _pilot(scene, width=32, height=24, seed=2, time_budget=60.0)
+    closed = kernel.choose(scene, s, parts)[0].options["auto"]
+    open_ = kernel.choose(scene, kernel.for_time_budget(scene, s, slots=2), parts)[0]
+    report = open_.options["auto"]
+    chains = [n for n in report["candidates"] if kernel.integrators.get(n).traits.metropolis]
+    assert chains, report
+    for n in chains:
+        c_open, c_closed = report["candidates"][n], closed["candidates"][n]
+        assert c_closed["bootstrap"] == s.bootstrap
+        per_sample = c_closed["setup_cost"] / s.bootstrap
+        share = mlt_common.BOOTSTRAP_SHARE * report["budget_core_seconds"]
+        assert c_open["bootstrap"] == pytest.approx(
+            min(mlt_common.OPEN_BOOTSTRAP, share / per_sample), rel=1e-9
+        )
+        assert c_open["setup_cost"] <= share * (1 + 1e-9)
+        assert c_open["bootstrap"] > c_closed["bootstrap"]
+    # on door b's error is most of mlt's and mmlt's at 60 s (seeds 1-3: 2.9-3.1x and 1.6x
+    # less with the farm's bootstrap); pssmlt's is mostly its chains' (1.00-1.01x)
+    for n in ("mlt", "mmlt"):
+        assert report["candidates"][n]["rel_mse"] < 0.8 * closed["candidates"][n]["rel_mse"]

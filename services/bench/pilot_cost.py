@@ -1,12 +1,21 @@
-"""Refit auto's cost weights (:data:`~mltfarm.services.render.pilot.COST_WEIGHTS`).
+"""Refit auto's cost weights (:data:`~mltfarm.services.render.pilot.COST_WEIGHTS` and
+:data:`~mltfarm.services.render.pilot.SETUP_WEIGHTS`).
 
-Runs every pilot piece of ``auto`` on a few scenes, in this process, and fits, per
-integrator, core-seconds per counted item (rays, shaded vertices, mutations, samples,
-bootstrap samples) by non-negative least squares on the pieces' wall times. Prints wall
-seconds over counted cost with the current and the fitted weights (1.0 is right) and the
-fitted ``COST_WEIGHTS``.
+The pilot prices a candidate's main run by what its pieces counted (rays, shaded
+vertices, mutations, samples, bootstrap samples), so the weights must say what those
+items cost in a *main run*: full-width chain units and full batches, not the pilot's
+small passes. This bench runs, in this process, per scene and integrator, what a job's
+main run is made of: pt and bdpt units, and for the Metropolis family its bootstrap
+parts (the setup weights) and one chain unit of the integrator's default width, its
+chains a few hundred mutations long (the chain weights). It fits core-seconds per item
+by non-negative least squares on their wall times, and prints wall seconds over counted
+cost with the current and the fitted weights (1.0 is right) and the fitted tables.
 
     python -m mltfarm.services.bench.pilot_cost --scenes cornell door egg pool
+
+(Fitted on the pilot's own pieces instead, the chain weights came out 1.4x (pt) to
+2.4x (mlt) under a farm's main run, unevenly, because an MLT piece is mostly bootstrap:
+auto then took mlt for 1.7x cheaper against pt than it ran.)
 
 Timings are this machine's: run it on a quiet one. The choice stays deterministic
 whatever the weights say; wrong weights only make auto choose less well.
@@ -15,19 +24,18 @@ whatever the weights say; wrong weights only make auto choose less well.
 from __future__ import annotations
 
 import argparse
+import time
 from collections import defaultdict
+from typing import Any
 
 import numpy as np
 from mltfarm.services.render import integrators, kernel, pilot
 
-ITEMS = ("rays", "vertices", "mutations", "samples", "bootstrap")
-
-
-def _rows(part: kernel.PilotPart) -> list[float]:
-    c = part.counts
-    return [c.get("rays", 0.0) + c.get("setup_rays", 0.0), c.get("vertices", 0.0),
-            c.get("mutations", 0.0), c.get("samples", 0.0),
-            c.get("setup_bootstrap", 0.0)]  # fmt: skip
+CHAIN_ITEMS = ("rays", "vertices", "mutations", "samples")
+SETUP_ITEMS = ("rays", "bootstrap")
+RES = {"cornell": (64, 64), "door": (72, 40), "egg": (64, 64), "pool": (96, 60)}
+MUTATIONS_PER_CHAIN = 300  # about a 60 s open render's at these resolutions, on 2 cores
+UNIT_SECONDS = 2.0  # roughly, per timed pt or bdpt unit
 
 
 def _nnls(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -42,37 +50,88 @@ def _nnls(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         keep.pop(int(np.argmin(x)))
 
 
+def _timed(fn: Any, ctx: Any) -> tuple[Any, float, float]:
+    r0, t0 = ctx.accel.rays, time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0, float(ctx.accel.rays - r0)
+
+
+def _chain_row(counts: dict[str, float], rays: float) -> list[float]:
+    c = {**counts, "rays": rays,
+         "samples": counts.get("samples", 0.0) + counts.get("direct_samples", 0.0)}  # fmt: skip
+    return [float(c.get(k, 0.0)) for k in CHAIN_ITEMS]
+
+
+def measure(scene_name: str, name: str, seed: int) -> tuple[list, list]:
+    """([(chain row, seconds)], [(setup row, seconds)]) of one main-run-like render."""
+    scene = kernel.load_job_scene(scene_name)
+    w, h = RES.get(scene_name, (64, 64))
+    base = kernel.RenderSettings(integrator=name, seed=seed + 1, width=w, height=h)
+    ctx = kernel.context(scene, base)
+    if not integrators.get(name).traits.metropolis:
+        # time one unit of the default spp, then render one scaled to about UNIT_SECONDS
+        _, secs, _ = _timed(lambda: kernel.run_unit(scene, base, 0, None), ctx)
+        spp = max(1, round(base.spp * UNIT_SECONDS / max(secs, 1e-3)))
+        s = kernel.RenderSettings(integrator=name, seed=seed + 1, width=w, height=h, spp=spp)
+        res, secs, rays = _timed(lambda: kernel.run_unit(scene, s, 0, None), ctx)
+        return [(_chain_row(res.counts, rays), secs)], []
+    cpu = integrators.get(name).traits.chains_per_unit
+    s = kernel.RenderSettings(integrator=name, seed=seed + 1, width=w, height=h,
+                              bootstrap=1 << 17, chains=cpu,
+                              mpp=MUTATIONS_PER_CHAIN * cpu / (w * h))  # fmt: skip
+    setup = []
+    parts = []
+    for a, b in kernel.plan(scene, s).bootstrap_ranges:
+        part, secs, rays = _timed(lambda a=a, b=b: kernel.run_bootstrap(scene, s, a, b), ctx)
+        parts.append(part)
+        setup.append(([rays, float(b - a)], secs))
+    norm = kernel.finish_bootstrap(scene, s, parts)
+    res, secs, rays = _timed(lambda: kernel.run_unit(scene, s, 0, norm), ctx)
+    return [(_chain_row(res.counts, rays), secs)], setup
+
+
+def _fit(rows: dict[str, list], items: tuple[str, ...], current: dict[str, dict[str, float]],
+         title: str) -> dict[str, dict[str, float]]:  # fmt: skip
+    print(f"\n{title}\n")
+    print("| integrator | runs | seconds / cost (current) | seconds / cost (fitted) | fit |")
+    print("|---|---|---|---|---|")
+    fitted = {}
+    for n, rs in rows.items():
+        A = np.array([r for r, _ in rs])
+        t = np.array([secs for _, secs in rs])
+        w = _nnls(A, t)
+        fitted[n] = {k: float(f"{v:.3g}") for k, v in zip(items, w, strict=True) if v > 0}
+        cur = A @ np.array([current.get(n, {}).get(k, 0.0) for k in items])
+        print(f"| {n} | {len(rs)} | {t.sum() / max(cur.sum(), 1e-300):.2f} | "
+              f"{t.sum() / max((A @ w).sum(), 1e-300):.2f} | {fitted[n]} |")  # fmt: skip
+    return fitted
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mltfarm.services.bench.pilot_cost")
     ap.add_argument("--scenes", nargs="+", default=["cornell", "door", "egg", "pool"])
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--integrators", nargs="+", default=integrators.names())
     a = ap.parse_args(argv)
     kernel.warm_up()
-    rows, secs, names = [], [], []
-    for name in a.scenes:
-        scene = kernel.load_job_scene(name)
-        for seed in range(a.seeds):
-            s = kernel.RenderSettings(integrator=kernel.AUTO, seed=seed)
-            for j in range(kernel.plan(scene, s).pilot):
-                p = kernel.run_pilot(scene, s, j)
-                if p.passes:  # not pruned
-                    rows.append(_rows(p))
-                    secs.append(p.seconds)
-                    names.append(integrators.names()[j // pilot.PIECES])
-    A, t = np.array(rows), np.array(secs)
-    by: dict[str, list[int]] = defaultdict(list)
-    for i, n in enumerate(names):
-        by[n].append(i)
-    print("| integrator | pieces | seconds / cost (current) | seconds / cost (fitted) | fit |")
-    print("|---|---|---|---|---|")
-    fitted = {}
-    for n, idx in by.items():
-        w = _nnls(A[idx], t[idx])
-        fitted[n] = {k: float(f"{v:.3g}") for k, v in zip(ITEMS, w, strict=True)}
-        cur = A[idx] @ np.array([pilot.COST_WEIGHTS[n].get(k, 0.0) for k in ITEMS])
-        print(f"| {n} | {len(idx)} | {t[idx].sum() / cur.sum():.2f} | "
-              f"{t[idx].sum() / (A[idx] @ w).sum():.2f} | {fitted[n]} |")  # fmt: skip
-    print("\nCOST_WEIGHTS =", fitted)
+    chain: dict[str, list] = defaultdict(list)
+    setup: dict[str, list] = defaultdict(list)
+    for scene_name in a.scenes:
+        for name in a.integrators:
+            for seed in range(a.seeds):
+                c, su = measure(scene_name, name, seed)
+                chain[name] += c
+                setup[name] += su
+                print(f"{scene_name} {name} seed {seed}: chain {c[0][1]:.2f} s {c[0][0]}",
+                      flush=True)  # fmt: skip
+    fc = _fit(chain, CHAIN_ITEMS, pilot.COST_WEIGHTS, "chain weights (main-run units)")
+    fs = _fit({n: r for n, r in setup.items() if r}, SETUP_ITEMS, pilot.SETUP_WEIGHTS,
+              "setup weights (bootstrap parts)")  # fmt: skip
+    pt = [secs / r[CHAIN_ITEMS.index("samples")] for r, secs in chain.get("pt", [])]
+    print("\nCOST_WEIGHTS =", fc)
+    print("SETUP_WEIGHTS =", fs)
+    if pt:
+        print(f"PT_SAMPLE_COST = {float(np.median(pt)):.3g}  # pt's median over {len(pt)} runs")
     return 0
 
 

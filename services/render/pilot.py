@@ -9,7 +9,8 @@
    use), divided by the work the candidate could do in the budget. The lowest wins.
 
 The cost of a piece is *counted* work (rays, shaded vertices, mutations, bootstrap
-samples, each with a weight in :data:`COST_WEIGHTS`), never wall time, so the choice is a
+samples, each with a weight in :data:`COST_WEIGHTS` or :data:`SETUP_WEIGHTS`, fitted on
+main-run units), never wall time, so the choice is a
 pure function of (scene, settings, seed) and the EXR stays bitwise reproducible whatever
 the farm does. The weights turn counts into estimated core-seconds; refit them with
 ``python -m mltfarm.services.bench.pilot_cost`` when the kernels' relative speeds change
@@ -33,6 +34,7 @@ import numpy as np
 
 from . import analysis, integrators
 from .analysis import SceneAnalysis
+from .integrators import mlt_common
 from .integrators.common import SceneContext
 from .job import NoLightError, PilotPart, RenderSettings, UnitResult
 from .scene.compiled import CompiledScene
@@ -42,25 +44,42 @@ Context = Callable[[CompiledScene, RenderSettings], SceneContext]
 PIECES = 4  # independent pieces per candidate; their spread is the variance estimate
 PILOT_PIXELS = 64 * 64  # the pilot renders at most this many pixels (same aspect)
 PILOT_SHARE = 0.1  # of a time budget, at most
+# ... and at most this much counted work in all (core-seconds: the share of 60 s on 2 cores).
+# The choice needs pieces of a size, not a share: a smaller pilot misjudges (the MLT family
+# looks better the smaller its pieces; at 0.025 of 60 s pool chose mlt or pssmlt over pt in
+# 3 seeds of 3, though pt was 1.45x better), a larger one decides nothing more, and a long
+# render should not spend a tenth of itself deciding.
+PILOT_MAX_CORE_SECONDS = 12.0
 NOMINAL_WORKERS = 2  # core-seconds per second of budget the pilot plans for
 PIECE_COST = 0.15  # core-seconds of counted work per piece without a time budget
 MAX_PASSES = 64
 MLT_PASS = {"mpp": 4.0, "bootstrap": 4096, "chains": 512}  # one mini-render of a chain piece
 EPS = 0.01  # relMSE's epsilon, as services/bench/metrics
 MISSING_Z = 4.0  # a candidate this many standard errors darker than the others misses light
-# core-seconds per counted item and integrator (their rays cost differently: a bdpt ray
-# comes with its connections' shading), the non-negative least-squares fit of each one's
-# pilot pieces on cornell, door, egg and pool (services/bench/pilot_cost, 2026-12-24,
-# load ~1; items not listed weigh 0). One set of weights for all (rays 3.45e-7, samples
-# 1.23e-7) made bdpt look 1.8x cheaper against pt than it ran: 1.21 s per counted second
-# against pt's 0.68, and it chose bdpt on glass_mirror, where pt was 1.3x better.
+# core-seconds per counted item and integrator in a main run (their rays cost
+# differently: a bdpt ray comes with its connections' shading). COST_WEIGHTS prices the
+# work that scales with the job's amount (samples; chain mutations), SETUP_WEIGHTS the
+# Metropolis family's bootstrap. Both are the non-negative least-squares fit of main-run
+# units and bootstrap parts on cornell, door, egg and pool (services/bench/pilot_cost;
+# items not listed weigh 0). One set of weights for all made bdpt look 1.8x cheaper
+# against pt than it ran; weights fitted on the pilot's own pieces, which for the MLT
+# family are mostly bootstrap, priced a farm's mlt mutations at 0.41x and its pt samples
+# at 0.70x of what they cost (door, 60 s), so auto took mlt where pt was 1.5-1.9x better.
 COST_WEIGHTS: dict[str, dict[str, float]] = {
-    "pt": {"rays": 0.0, "vertices": 6.46e-08, "samples": 1.48e-06},
-    "bdpt": {"rays": 2.54e-07, "samples": 4.37e-06},
-    "pssmlt": {"rays": 3.83e-07, "mutations": 1.22e-06},
-    "mmlt": {"rays": 4.1e-07},
-    "mlt": {"rays": 4.89e-07},
+    "pt": {"rays": 3.21e-07},
+    "bdpt": {"rays": 2.81e-07, "vertices": 5.84e-07},
+    "pssmlt": {"rays": 4.45e-07, "mutations": 3.54e-06},
+    "mmlt": {"rays": 8.14e-07, "mutations": 3.37e-07},
+    "mlt": {"rays": 8.34e-07, "mutations": 1.67e-06},
 }  # fmt: skip
+SETUP_WEIGHTS: dict[str, dict[str, float]] = {
+    "pssmlt": {"rays": 4.83e-07, "bootstrap": 2.33e-06},
+    "mmlt": {"rays": 4.14e-07, "bootstrap": 1.67e-06},
+    "mlt": {"rays": 4.74e-07, "bootstrap": 1.62e-06},
+}  # fmt: skip
+# A pt sample where the pilot has no pt estimate (pruned or dark) to price one by: the
+# median of the same fit's scenes (1.5-3.1e-6 s; a job's spp must not make it free).
+PT_SAMPLE_COST = 2.1e-06
 
 
 # -- what runs -----------------------------------------------------------------------------
@@ -93,11 +112,17 @@ def pilot_size(scene: CompiledScene, s: RenderSettings) -> tuple[int, int]:
     return max(1, w // f), max(1, h // f)
 
 
+def pilot_core_seconds(s: RenderSettings) -> float:
+    """The counted work a time budget gives the whole pilot: PILOT_SHARE of it on
+    NOMINAL_WORKERS cores, capped at PILOT_MAX_CORE_SECONDS (0 without a budget)."""
+    return min(PILOT_SHARE * (s.time_budget or 0.0) * NOMINAL_WORKERS, PILOT_MAX_CORE_SECONDS)
+
+
 def piece_target(n_pieces: int, s: RenderSettings) -> float:
-    """Counted work (core-seconds) per piece: PILOT_SHARE of a time budget on
-    NOMINAL_WORKERS cores, or PIECE_COST."""
+    """Counted work (core-seconds) per piece: :func:`pilot_core_seconds` shared by the
+    pieces, or PIECE_COST without a time budget."""
     if s.time_budget:
-        return PILOT_SHARE * s.time_budget * NOMINAL_WORKERS / max(n_pieces, 1)
+        return pilot_core_seconds(s) / max(n_pieces, 1)
     return PIECE_COST
 
 
@@ -127,7 +152,9 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
     chain: dict[str, float] = {}
     passes = 0
     b_rel_var = 0.0
-    while passes < MAX_PASSES and (passes == 0 or cost(setup, name) + cost(chain, name) < target):
+    while passes < MAX_PASSES and (
+        passes == 0 or cost(setup, name, True) + cost(chain, name) < target
+    ):
         sp = RenderSettings(
             integrator=name, spp=1, seed=_seed(s.seed, piece, passes), max_depth=s.max_depth,
             width=pw, height=ph, p_large=s.p_large,
@@ -144,9 +171,9 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
                 acc[k] = acc.get(k, 0.0) + v
         passes += 1
     work = chain.get("mutations", 0.0) or chain.get("samples", 0.0)
-    fixed = cost(setup, name) / max(setup.get("bootstrap", 0.0), 1.0)
+    fixed = cost(setup, name, True) / max(setup.get("bootstrap", 0.0), 1.0)
     counts = {**{f"setup_{k}": v for k, v in setup.items()}, **chain}
-    c_setup, c_chain = cost(setup, name), cost(chain, name)
+    c_setup, c_chain = cost(setup, name, True), cost(chain, name)
     return PilotPart(piece, img / passes, c_setup + c_chain, c_chain, work,
                      fixed, passes, counts, b_rel_var / passes,
                      time.perf_counter() - t0)  # fmt: skip
@@ -156,9 +183,11 @@ def _pass_work(integ: integrators.Integrator) -> dict[str, Any]:
     return dict(MLT_PASS) if integ.traits.metropolis else {}
 
 
-def cost(counts: dict[str, float], name: str) -> float:
-    """Counted work of integrator ``name`` in estimated core-seconds."""
-    return float(sum(w * counts.get(k, 0.0) for k, w in COST_WEIGHTS[name].items()))
+def cost(counts: dict[str, float], name: str, setup: bool = False) -> float:
+    """Counted work of integrator ``name`` in estimated core-seconds: of its bootstrap
+    if ``setup``, else of its samples or chains."""
+    table = (SETUP_WEIGHTS if setup else COST_WEIGHTS).get(name, {})
+    return float(sum(w * counts.get(k, 0.0) for k, w in table.items()))
 
 
 def _one_pass(ctx: SceneContext, scene: CompiledScene, s: RenderSettings,
@@ -200,6 +229,7 @@ class _Estimate:
     fixed: float  # cost per bootstrap sample
     per_work: float  # chain cost per sample or mutation at the pilot's resolution
     b_var_sample: float  # MLT: (b_se / b)^2 times bootstrap samples (b's noise per sample)
+    m_b_var: float  # MLT: the relative variance that b's noise gives the mean of m
 
 
 def _estimate(parts: list[PilotPart]) -> _Estimate:
@@ -219,8 +249,10 @@ def _estimate(parts: list[PilotPart]) -> _Estimate:
     # pieces with more work have less variance: var_r = sigma^2 / W_r
     var_cost = np.tensordot(wts, (imgs - mean) ** 2, 1) / (len(parts) - 1)
     per_work = float(wts.sum() / max(sum(p.work for p in parts), 1.0))
+    # a piece's passes each have their own bootstrap: its mean carries their mean b error
+    m_b_var = float(np.mean([p.b_rel_var / max(p.passes, 1) for p in parts])) / len(parts)
     return _Estimate(mean, var_cost, m, float(np.mean([p.fixed_per_sample for p in parts])),
-                     per_work, b_var_sample)  # fmt: skip
+                     per_work, b_var_sample, m_b_var)  # fmt: skip
 
 
 def choose(context: Context, scene: CompiledScene, s: RenderSettings,
@@ -251,7 +283,7 @@ def choose(context: Context, scene: CompiledScene, s: RenderSettings,
     budget = _budget(s, est, w * h)
     table: dict[str, dict[str, float]] = {}
     for n, e in est.items():
-        n_boot = _main_bootstrap(s, n)
+        n_boot = _main_bootstrap(s, n, e, budget)
         fixed = e.fixed * n_boot
         room = max(budget - fixed, 1e-3 * budget)
         # chains: variance per work over the work the budget leaves, at the job's pixels;
@@ -260,7 +292,8 @@ def choose(context: Context, scene: CompiledScene, s: RenderSettings,
         scale = e.mean**2 * e.b_var_sample / max(n_boot, 1)
         rel = float(np.mean((chains + scale) / (ref + EPS) ** 2))
         table[n] = {"rel_mse": rel, "efficiency": 1.0 / max(rel * budget, 1e-300),
-                    "cost_per_work": e.per_work, "setup_cost": fixed}  # fmt: skip
+                    "cost_per_work": e.per_work, "setup_cost": fixed,
+                    "bootstrap": n_boot}  # fmt: skip
     # nothing usable (no piece found light): the path tracer finds whatever can be found
     chosen = min(table, key=lambda n: table[n]["rel_mse"]) if table else "pt"
     report = {"chosen": chosen, "candidates": table, "pruned": pruned, "excluded": excluded,
@@ -272,10 +305,16 @@ def choose(context: Context, scene: CompiledScene, s: RenderSettings,
 
 def _exclude_dark(est: dict[str, _Estimate], excluded: dict[str, str]) -> None:
     """Drop a candidate whose pieces are significantly darker than the others': it
-    misses light that they find (a path tracer and a small light seen via glass)."""
+    misses light that they find (a path tracer and a small light seen via glass). An MLT
+    candidate's standard error includes what its bootstraps' own variance says of b:
+    4 pieces can agree by chance while sharing a low b (a small bootstrap's mean of
+    skewed contributions is more often low than high), and on glass_mirror mmlt's
+    pieces were then 5.7 % dark at z -5, though mmlt misses nothing."""
     if len(est) < 2:
         return
-    stats = {n: (float(e.m.mean()), float(e.m.std(ddof=1) / math.sqrt(len(e.m))))
+    stats = {n: (float(e.m.mean()),
+                 math.hypot(float(e.m.std(ddof=1)) / math.sqrt(len(e.m)),
+                            float(e.m.mean()) * math.sqrt(e.m_b_var)))
              for n, e in est.items()}  # fmt: skip
     for n, (m, se) in stats.items():
         others = [v for k, v in stats.items() if k != n]
@@ -289,8 +328,19 @@ def _exclude_dark(est: dict[str, _Estimate], excluded: dict[str, str]) -> None:
         est.pop(n, None)
 
 
-def _main_bootstrap(s: RenderSettings, name: str) -> int:
-    return s.bootstrap if integrators.get(name).traits.metropolis else 0
+def _main_bootstrap(s: RenderSettings, name: str, e: _Estimate, budget: float) -> float:
+    """The bootstrap samples the main run of MLT-family ``name`` will draw: an open-ended
+    farm render (a time budget, no amount of work) runs its bootstrap for BOOTSTRAP_SHARE
+    of the time (mlt_common.plan, the scheduler's cut), so that is what ``budget`` buys
+    at the pilot's cost per sample; otherwise the job's ``s.bootstrap``. (Taking
+    s.bootstrap for both overstated b's error 20-70x at 60-240 s, and at 240 s door's
+    choice of mlt over pt, 4x better there, came down to a margin of 3 %.)"""
+    if not integrators.get(name).traits.metropolis:
+        return 0.0
+    if s.time_budget and s.open_slots and e.fixed > 0:
+        planned = max(s.bootstrap, mlt_common.OPEN_BOOTSTRAP)
+        return float(min(planned, mlt_common.BOOTSTRAP_SHARE * budget / e.fixed))
+    return float(s.bootstrap)
 
 
 def _budget(s: RenderSettings, est: dict[str, _Estimate], n_pix: int) -> float:
@@ -298,9 +348,9 @@ def _budget(s: RenderSettings, est: dict[str, _Estimate], n_pix: int) -> float:
     samples per pixel of the path tracer cost (by its pilot, else by its weight per
     sample: pt pruned or dark must not make the job free)."""
     if s.time_budget:
-        return (1.0 - PILOT_SHARE) * s.time_budget * NOMINAL_WORKERS
+        return s.time_budget * NOMINAL_WORKERS - pilot_core_seconds(s)
     pt = est.get("pt")
-    per_sample = pt.per_work if pt is not None else cost({"samples": 1.0}, "pt")
+    per_sample = pt.per_work if pt is not None else PT_SAMPLE_COST
     return float(s.spp * n_pix * per_sample)
 
 
@@ -321,7 +371,7 @@ def _chosen_settings(scene: CompiledScene, s: RenderSettings, name: str, a: Scen
         return base
     w, h, _ = s.resolved(scene)
     per = e.per_work
-    room = max(budget - e.fixed * _main_bootstrap(s, name), 0.0)
+    room = max(budget - e.fixed * _main_bootstrap(s, name, e, budget), 0.0)
     amount = room / max(per, 1e-300) / (w * h)
     if integ.traits.metropolis:
         return dataclasses.replace(base, mpp=max(1.0, round(amount, 3)))
