@@ -8,6 +8,7 @@ import dataclasses
 import json
 import random
 
+import numpy as np
 import pytest
 from mltfarm.services.jobs import RenderParams
 from mltfarm.services.render import analysis, imageio, kernel, pilot
@@ -257,3 +258,27 @@ def test_an_open_ended_renders_bootstrap_is_its_share_of_the_budget():
     # less with the farm's bootstrap); pssmlt's is mostly its chains' (1.00-1.01x)
     for n in ("mlt", "mmlt"):
         assert report["candidates"][n]["rel_mse"] < 0.8 * closed["candidates"][n]["rel_mse"]
+
+
+def test_the_cost_bench_times_main_run_units(monkeypatch):
+    """services/bench/pilot_cost fits the weights on what a main run is made of: a chain
+    unit of the integrator's default width with MUTATIONS_PER_CHAIN steps, its bootstrap
+    parts (the setup rows), and a pt unit; each row is what that unit counted."""
+    from mltfarm.services.bench import pilot_cost
+
+    monkeypatch.setattr(pilot_cost, "MUTATIONS_PER_CHAIN", 2)
+    monkeypatch.setattr(pilot_cost, "UNIT_SECONDS", 0.05)
+    monkeypatch.setitem(pilot_cost.RES, "cornell", (16, 16))
+    chain, setup = pilot_cost.measure("cornell", "mmlt", 0)
+    ((row, secs),) = chain
+    cpu = kernel.integrators.get("mmlt").traits.chains_per_unit
+    items = dict(zip(pilot_cost.CHAIN_ITEMS, row, strict=True))
+    assert items["mutations"] == 2 * cpu and items["rays"] > 0 and secs > 0
+    assert sum(r[1] for r, _ in setup) == 1 << 17  # every bootstrap sample, by its parts
+    assert all(r[0] > 0 for r, _ in setup)
+    ((row, _),) = pilot_cost.measure("cornell", "pt", 0)[0]
+    items = dict(zip(pilot_cost.CHAIN_ITEMS, row, strict=True))
+    assert items["samples"] > 0 and items["rays"] >= items["samples"]
+    assert pilot_cost.measure("cornell", "pt", 0)[1] == []
+    w = pilot_cost._nnls(np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]), np.array([2.0, 3.0, 5.0]))
+    assert w == pytest.approx([2.0, 3.0])

@@ -10,9 +10,9 @@
 
 The cost of a piece is *counted* work (rays, shaded vertices, mutations, bootstrap
 samples, each with a weight in :data:`COST_WEIGHTS` or :data:`SETUP_WEIGHTS`, fitted on
-main-run units), never wall time, so the choice is a
-pure function of (scene, settings, seed) and the EXR stays bitwise reproducible whatever
-the farm does. The weights turn counts into estimated core-seconds; refit them with
+main-run units), never wall time, so the choice is a pure function of (scene, settings,
+seed) and the EXR stays bitwise reproducible whatever the farm does. The weights turn
+counts into estimated core-seconds; refit them with
 ``python -m mltfarm.services.bench.pilot_cost`` when the kernels' relative speeds change
 (a wrong weight costs efficiency, never correctness).
 
@@ -46,9 +46,9 @@ PILOT_PIXELS = 64 * 64  # the pilot renders at most this many pixels (same aspec
 PILOT_SHARE = 0.1  # of a time budget, at most
 # ... and at most this much counted work in all (core-seconds: the share of 60 s on 2 cores).
 # The choice needs pieces of a size, not a share: a smaller pilot misjudges (the MLT family
-# looks better the smaller its pieces; at 0.025 of 60 s pool chose mlt or pssmlt over pt in
-# 3 seeds of 3, though pt was 1.45x better), a larger one decides nothing more, and a long
-# render should not spend a tenth of itself deciding.
+# looks better the smaller its pieces: with 6 core-seconds pool chose mlt over pt in 2
+# seeds of 3, with 3 in 3 of 3, though pt was 1.45-1.9x better), a larger one decides
+# nothing more, and a long render should not spend a tenth of itself deciding.
 PILOT_MAX_CORE_SECONDS = 12.0
 NOMINAL_WORKERS = 2  # core-seconds per second of budget the pilot plans for
 PIECE_COST = 0.15  # core-seconds of counted work per piece without a time budget
@@ -345,8 +345,8 @@ def _main_bootstrap(s: RenderSettings, name: str, e: _Estimate, budget: float) -
 
 def _budget(s: RenderSettings, est: dict[str, _Estimate], n_pix: int) -> float:
     """The main run's counted work: the rest of a time budget, or what ``s.spp``
-    samples per pixel of the path tracer cost (by its pilot, else by its weight per
-    sample: pt pruned or dark must not make the job free)."""
+    samples per pixel of the path tracer cost (by its pilot, else by PT_SAMPLE_COST:
+    pt pruned or dark must not make the job free)."""
     if s.time_budget:
         return s.time_budget * NOMINAL_WORKERS - pilot_core_seconds(s)
     pt = est.get("pt")
