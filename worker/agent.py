@@ -50,7 +50,6 @@ class WorkerAgent:
         self._draining = threading.Event()
         self._hard = threading.Event()
         self._done = threading.Event()
-        self._warm_lock = threading.Lock()
         self._on_ready = on_ready  # (slot, what its kernel process did to get ready)
         self.current: list[ClaimedTask | None] = [None] * self.procs
         self.stats = {"tasks_done": 0, "tasks_failed": 0, "stale": 0, "handed_back": 0}
@@ -161,11 +160,11 @@ class WorkerAgent:
     def _slot(self, i: int) -> None:
         ex = Executor(self.storage.spec(), self.settings.kernel_module)
         try:
-            # One slot at a time: the first compiles the kernels into the shared cache, the
-            # others then load them in a second instead of compiling them again beside it.
-            with self._warm_lock:
-                ex.start()
-                ready = ex.wait_ready(self.settings.kernel_warmup_timeout_seconds)
+            # Side by side: the kernel's warm-up takes a file lock while the cache is cold,
+            # so that one process compiles and the others wait and load
+            # (services/render/jit.compile_lock).
+            ex.start()
+            ready = ex.wait_ready(self.settings.kernel_warmup_timeout_seconds)
             log.info("slot %d: %s", i, ready.get("warm", "ready"))
             if self._on_ready is not None:
                 self._on_ready(i, str(ready.get("warm", "ready")))

@@ -22,9 +22,11 @@ user cache), which works for an installed, read-only package and the compose ima
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
@@ -134,3 +136,37 @@ def compile_counts() -> tuple[int, int]:
         compiled += sum(d.stats.cache_misses.values())
         loaded += sum(d.stats.cache_hits.values())
     return compiled, loaded
+
+
+WARM_MARKER = "warm"  # in the package hash's cache folder: a warm-up finished there
+
+
+@contextlib.contextmanager
+def compile_lock() -> Iterator[None]:
+    """Held by a process while it compiles or loads every kernel for the first time
+    (``kernel.warm_up``), across processes: the first to take it compiles into the
+    cache, and the others, waiting, then load from it in a second instead of compiling
+    the same code beside it. Once a warm-up has finished under this package hash (its
+    marker file), there is nothing to wait for, so a farm's kernel processes start side
+    by side (the worker used to start its slots one after another for this, and on
+    2 slots the second lost 1.5-3 s of a time budget). Where the cache folder cannot be
+    written, numba cannot cache either: each process compiles on its own."""
+    d = cache_dir() / package_hash()
+    marker = d / WARM_MARKER
+    if marker.exists():
+        yield
+        return
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        f = open(d / ".compile.lock", "a+")  # noqa: SIM115 (held across the yield)
+    except OSError:
+        yield
+        return
+    with f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+            with contextlib.suppress(OSError):
+                marker.touch()
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

@@ -262,16 +262,17 @@ def warm_up() -> WarmUp:
         return _WARM[0]
     t0 = time.perf_counter()
     c0, l0 = jit.compile_counts()
-    meshes.warm_up()
-    scene = load_job_scene("cornell")
-    tiny = {"width": 8, "height": 8, "seed": 1, "spp": 1, "mpp": 1.0, "bootstrap": 4096,
-            "chains": 64}  # fmt: skip
-    for name in integrators.names():
-        s = RenderSettings(integrator=name, **tiny)  # type: ignore[arg-type]
-        pl = plan(scene, s)
-        parts = [run_bootstrap(scene, s, a, b) for a, b in pl.bootstrap_ranges]
-        norm = finish_bootstrap(scene, s, parts)
-        run_unit(scene, s, 0, norm)
+    with jit.compile_lock():
+        meshes.warm_up()
+        scene = load_job_scene("cornell")
+        tiny = {"width": 8, "height": 8, "seed": 1, "spp": 1, "mpp": 1.0, "bootstrap": 4096,
+                "chains": 64}  # fmt: skip
+        for name in integrators.names():
+            s = RenderSettings(integrator=name, **tiny)  # type: ignore[arg-type]
+            pl = plan(scene, s)
+            parts = [run_bootstrap(scene, s, a, b) for a, b in pl.bootstrap_ranges]
+            norm = finish_bootstrap(scene, s, parts)
+            run_unit(scene, s, 0, norm)
     c1, l1 = jit.compile_counts()
     _WARM.append(WarmUp(c1 - c0, l1 - l0, time.perf_counter() - t0))
     return _WARM[0]
