@@ -254,8 +254,9 @@ def test_an_open_ended_renders_bootstrap_is_its_share_of_the_budget():
         )
         assert c_open["setup_cost"] <= share * (1 + 1e-9)
         assert c_open["bootstrap"] > c_closed["bootstrap"]
-    # on door b's error is most of mlt's and mmlt's at 60 s (seeds 1-3: 2.9-3.1x and 1.6x
-    # less with the farm's bootstrap); pssmlt's is mostly its chains' (1.00-1.01x)
+    # on door b's error is most of mlt's and mmlt's at 60 s (seeds 1-3, with the cost
+    # weights of 2026-12-24: 2.9-3.1x and 1.6x less with the farm's bootstrap); pssmlt's
+    # is mostly its chains' (1.00-1.01x)
     for n in ("mlt", "mmlt"):
         assert report["candidates"][n]["rel_mse"] < 0.8 * closed["candidates"][n]["rel_mse"]
 
