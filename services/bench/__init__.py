@@ -30,6 +30,9 @@ import numpy as np
 from ..jobs import MLT_INTEGRATORS
 
 QUICK_SCENES = {"cornell": (64, 64), "door": (72, 40)}
+# the resolutions of docs/benchmarks/budget.md's tables (their quick references' sizes)
+BUDGET_SCENES = {"door": (72, 40), "pool": (96, 60), "egg": (64, 64), "cornell": (64, 64),
+                 "tests/reference/glass_mirror.xml": (64, 48)}  # fmt: skip
 QUICK_BUDGETS = [3.0, 6.0, 12.0]
 FULL_SCENES = ["cornell", "door", "egg", "pool"]
 FULL_BUDGETS = [15.0, 30.0, 60.0, 120.0, 240.0]

@@ -14,10 +14,8 @@ from __future__ import annotations
 import argparse
 import time
 
+from mltfarm.services.bench import BUDGET_SCENES
 from mltfarm.services.render import kernel
-
-SCENES = {"door": (72, 40), "pool": (96, 60), "egg": (64, 64), "cornell": (64, 64),
-          "tests/reference/glass_mirror.xml": (64, 48)}  # fmt: skip
 
 
 def choice(scene_name: str, res: tuple[int, int], seed: int, seconds: float, slots: int
@@ -36,7 +34,7 @@ def choice(scene_name: str, res: tuple[int, int], seed: int, seconds: float, slo
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mltfarm.services.bench.choice")
-    ap.add_argument("--scenes", nargs="+", default=list(SCENES))
+    ap.add_argument("--scenes", nargs="+", default=list(BUDGET_SCENES))
     ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--slots", type=int, default=2)
@@ -47,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---|---|---|---|")
     for name in a.scenes:
         for seed in a.seeds:
-            chosen, est, secs = choice(name, SCENES.get(name, (64, 64)), seed, a.seconds,
+            chosen, est, secs = choice(name, BUDGET_SCENES.get(name, (64, 64)), seed, a.seconds,
                                        a.slots)  # fmt: skip
             ratios = ", ".join(f"{n} {v / est[chosen]:.2f}" for n, v in est.items())
             print(f"| {name} | {seed} | {chosen} | {ratios} | {secs:.1f} |", flush=True)

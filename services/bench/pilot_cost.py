@@ -29,11 +29,12 @@ from collections import defaultdict
 from typing import Any
 
 import numpy as np
+from mltfarm.services.bench import BUDGET_SCENES
 from mltfarm.services.render import integrators, kernel, pilot
 
 CHAIN_ITEMS = ("rays", "vertices", "mutations", "samples")
 SETUP_ITEMS = ("rays", "bootstrap")
-RES = {"cornell": (64, 64), "door": (72, 40), "egg": (64, 64), "pool": (96, 60)}
+RES = BUDGET_SCENES
 MUTATIONS_PER_CHAIN = 300  # about a 60 s open render's at these resolutions, on 2 cores
 UNIT_SECONDS = 2.0  # roughly, per timed pt or bdpt unit
 

@@ -153,7 +153,7 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
     passes = 0
     b_rel_var = 0.0
     while passes < MAX_PASSES and (
-        passes == 0 or cost(setup, name, True) + cost(chain, name) < target
+        passes == 0 or cost(setup, name, bootstrap=True) + cost(chain, name) < target
     ):
         sp = RenderSettings(
             integrator=name, spp=1, seed=_seed(s.seed, piece, passes), max_depth=s.max_depth,
@@ -171,9 +171,9 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
                 acc[k] = acc.get(k, 0.0) + v
         passes += 1
     work = chain.get("mutations", 0.0) or chain.get("samples", 0.0)
-    fixed = cost(setup, name, True) / max(setup.get("bootstrap", 0.0), 1.0)
+    fixed = cost(setup, name, bootstrap=True) / max(setup.get("bootstrap", 0.0), 1.0)
     counts = {**{f"setup_{k}": v for k, v in setup.items()}, **chain}
-    c_setup, c_chain = cost(setup, name, True), cost(chain, name)
+    c_setup, c_chain = cost(setup, name, bootstrap=True), cost(chain, name)
     return PilotPart(piece, img / passes, c_setup + c_chain, c_chain, work,
                      fixed, passes, counts, b_rel_var / passes,
                      time.perf_counter() - t0)  # fmt: skip
@@ -183,10 +183,10 @@ def _pass_work(integ: integrators.Integrator) -> dict[str, Any]:
     return dict(MLT_PASS) if integ.traits.metropolis else {}
 
 
-def cost(counts: dict[str, float], name: str, setup: bool = False) -> float:
+def cost(counts: dict[str, float], name: str, bootstrap: bool = False) -> float:
     """Counted work of integrator ``name`` in estimated core-seconds: of its bootstrap
-    if ``setup``, else of its samples or chains."""
-    table = (SETUP_WEIGHTS if setup else COST_WEIGHTS).get(name, {})
+    if ``bootstrap``, else of its samples or chains."""
+    table = (SETUP_WEIGHTS if bootstrap else COST_WEIGHTS).get(name, {})
     return float(sum(w * counts.get(k, 0.0) for k, w in table.items()))
 
 

@@ -45,9 +45,7 @@ ERR = {"ok": False, "fatal": False, "error": "ConnectionError: the link was cut"
 def test_a_superseded_attempt_is_dropped_and_said_so(tmp_path, caplog, msg, call, answer):
     b = MemoryBackend(QueueConfig(lease_ms=200))
     j = _job(b, n_units=1)
-    fs = FarmSettings(
-        storage_dir=tmp_path, lease_seconds=0.3, kernel_module="tests.farm.fake_kernel"
-    )
+    fs = FarmSettings(storage_dir=tmp_path, lease_seconds=0.3, kernel_module=FAKE)
     agent = WorkerAgent(b, fs, procs=1, worker_id="A")
     agent._heartbeat_once()
     t1 = b.claim("A", "A/0")
@@ -71,7 +69,7 @@ def test_a_unit_under_a_deadline_is_told_its_share_of_the_time_left(tmp_path):
     b = MemoryBackend()
     j = _job(b, n_units=32)
     b.update_job(j.id, {"deadline": time.time() + 60.0})
-    fs = FarmSettings(storage_dir=tmp_path, kernel_module="tests.farm.fake_kernel")
+    fs = FarmSettings(storage_dir=tmp_path, kernel_module=FAKE)
     agent = WorkerAgent(b, fs, procs=2, worker_id="A")
     t1, t2 = b.claim("A", "A/0"), b.claim("A", "A/1")
     assert isinstance(t1, ClaimedTask) and isinstance(t2, ClaimedTask)
@@ -93,7 +91,7 @@ def test_a_jobs_first_unit_counts_the_slots_that_take_the_others(tmp_path):
     b = MemoryBackend()
     j = _job(b, n_units=2)
     b.update_job(j.id, {"deadline": time.time() + 60.0})
-    fs = FarmSettings(storage_dir=tmp_path, kernel_module="tests.farm.fake_kernel")
+    fs = FarmSettings(storage_dir=tmp_path, kernel_module=FAKE)
     two, one = (WorkerAgent(b, fs, procs=n, worker_id=f"W{n}") for n in (2, 1))
     t1 = b.claim("W2", "W2/0")
     assert isinstance(t1, ClaimedTask)
