@@ -25,6 +25,7 @@ import numpy as np
 
 from .jit import lane, scene_lane
 from .scene.compiled import LIGHT_AREA, LIGHT_CONSTANT, LIGHT_POINT, LIGHT_SPOT
+from .trig import acos
 from .vecmath import add, coordinate_system, dot, is_finite3, row, scale, sub, to_world
 from .warp import (
     INV_4PI,
@@ -121,12 +122,12 @@ def spot_falloff(ld, light, cos_t):
     """Mitsuba 3's spot profile at cos(angle to the axis) ``cos_t``; 0 for NaN."""
     if not (cos_t > ld.cos_cutoff[light]):
         return 0.0
-    c = min(cos_t, 1.0)
+    theta = acos(min(cos_t, 1.0))
     beam = ld.beam_width[light]
-    if c >= math.cos(beam):
+    if theta <= beam:
         return 1.0
     cutoff = ld.cutoff[light]
-    ramp = (cutoff - math.acos(c)) / max(cutoff - beam, 1e-12)
+    ramp = (cutoff - theta) / max(cutoff - beam, 1e-12)
     return min(max(ramp, 0.0), 1.0)
 
 
@@ -182,7 +183,7 @@ def sample_li(ld, p, u_sel, u0, u1):
             p_l = row(ld.position, light)
         w = sub(p_l, p)
         dist = math.sqrt(dot(w, w))
-        wi = (w[0] / dist, w[1] / dist, w[2] / dist) if dist > 0.0 else ZERO
+        wi = scale(w, 1.0 / dist) if dist > 0.0 else ZERO
         if kind == LIGHT_AREA:
             cos_l = -dot(n_l, wi)
             if cos_l > 0.0 and dist > 0.0:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 from .jit import lane
+from .trig import cos_small, sin_small, sincos_2pi
 
 INV_PI = 1.0 / math.pi
 INV_2PI = 0.5 / math.pi
@@ -21,10 +22,11 @@ def disk_concentric(u0, u1):
     if x == 0.0 and y == 0.0:
         return 0.0, 0.0
     if abs(x) > abs(y):
-        r, phi = x, (math.pi / 4) * (y / x)
-    else:
-        r, phi = y, (math.pi / 2) - (math.pi / 4) * (x / y)
-    return r * math.cos(phi), r * math.sin(phi)
+        phi = (math.pi / 4) * (y / x)
+        return x * cos_small(phi), x * sin_small(phi)
+    # phi = pi/2 - a: cos phi = sin a, sin phi = cos a, with a in [-pi/4, pi/4]
+    a = (math.pi / 4) * (x / y)
+    return y * sin_small(a), y * cos_small(a)
 
 
 @lane
@@ -40,8 +42,8 @@ def uniform_sphere(u0, u1):
     """A unit vector with pdf 1 / (4 pi)."""
     z = 1.0 - 2.0 * u0
     r = math.sqrt(max(0.0, 1.0 - z * z))
-    phi = 2.0 * math.pi * u1
-    return (r * math.cos(phi), r * math.sin(phi), z)
+    sin_phi, cos_phi = sincos_2pi(u1)
+    return (r * cos_phi, r * sin_phi, z)
 
 
 @lane
@@ -49,8 +51,8 @@ def uniform_cone(u0, u1, cos_max):
     """A unit vector in the cone about +z, pdf 1 / (2 pi (1 - cos_max))."""
     z = 1.0 - u0 * (1.0 - cos_max)
     r = math.sqrt(max(0.0, 1.0 - z * z))
-    phi = 2.0 * math.pi * u1
-    return (r * math.cos(phi), r * math.sin(phi), z)
+    sin_phi, cos_phi = sincos_2pi(u1)
+    return (r * cos_phi, r * sin_phi, z)
 
 
 @lane

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..jit import kernel, lane
 from ..scene.compiled import BECKMANN
+from ..trig import sincos_2pi
 from ..vecmath import cross, dot, normalize, row
 from . import special
 
@@ -113,8 +114,8 @@ def sample_ggx(a, wo, u0, u1):
         t1v = (1.0, 0.0, 0.0)  # any tangent will do at normal incidence
     t2v = cross(vh, t1v)
     r = math.sqrt(u0)
-    phi = 2.0 * math.pi * u1
-    t1, t2 = r * math.cos(phi), r * math.sin(phi)
+    sin_phi, cos_phi = sincos_2pi(u1)
+    t1, t2 = r * cos_phi, r * sin_phi
     s = 0.5 * (1.0 + vh[2])
     t2 = (1.0 - s) * math.sqrt(max(0.0, 1.0 - t1 * t1)) + s * t2
     t3 = math.sqrt(max(0.0, 1.0 - t1 * t1 - t2 * t2))

@@ -30,6 +30,7 @@ from .. import vecmath as vm
 from ..accel import offset_origin
 from ..camera import raster_ray
 from ..jit import kernel, lane, scene_lane
+from ..trig import sincos_2pi
 from .common import SceneContext
 from .mlt_layout import Perturb
 from .mlt_mutations import Draft, copy_row, lens_perturbable, lens_vertex, set_walk
@@ -56,10 +57,11 @@ def retrace_walk(W, i, o, d, first, last, ok):
 
 
 @lane
-def perturbed(w, th, ph):
-    """The unit direction at angle th from unit w, azimuth ph."""
+def perturbed(w, th, u_ph):
+    """The unit direction at angle th from unit w, azimuth 2 pi u_ph."""
     s, t = vm.coordinate_system(w)
-    a, b, c = math.sin(th) * math.cos(ph), math.sin(th) * math.sin(ph), math.cos(th)
+    sin_ph, cos_ph = sincos_2pi(u_ph)
+    a, b, c = math.sin(th) * cos_ph, math.sin(th) * sin_ph, math.cos(th)
     return vm.add(vm.add(vm.scale(s, a), vm.scale(t, b)), vm.scale(w, c))
 
 
@@ -74,8 +76,8 @@ def image_move(cam, mx, U, i, r1, r2, ok):
     """The camera ray through the image point moved by exp_size(r1, r2, u0) in direction
     2 pi u1: (direction, ok: the point stays on the image)."""
     R = exp_size(r1, r2, U[i, _RADIUS])
-    th = 2.0 * math.pi * U[i, _ANGLE]
-    px, py = mx.raster[i, 0] + R * math.cos(th), mx.raster[i, 1] + R * math.sin(th)
+    sin_th, cos_th = sincos_2pi(U[i, _ANGLE])
+    px, py = mx.raster[i, 0] + R * cos_th, mx.raster[i, 1] + R * sin_th
     ok = ok and px >= 0.0 and px < cam.width and py >= 0.0 and py < cam.height
     return raster_ray(cam, px, py), ok
 
@@ -195,7 +197,7 @@ def caustic_start(ld, X, mx, lum, U, th1, th2, sel, Y, W, c_out, z_out):
         pc, ngc = vtx(X.p, i, ci), vtx(X.ng, i, ci)
         w = vm.normalize(vm.sub(vtx(X.p, i, min(ci + 1, K - 1)), pc))
         th = exp_size(th1, th2, U[i, _RADIUS])
-        d = perturbed(w, th, 2.0 * math.pi * U[i, _ANGLE])
+        d = perturbed(w, th, U[i, _ANGLE])
         o = offset_origin(pc, ngc, d) if vm.dot(ngc, ngc) > 0.0 else pc
         retrace_walk(W, i, o, d, c + 1, z, ok)
         c_out[i], z_out[i] = c, z
@@ -280,7 +282,7 @@ def chain_start(X, spec, Y, U, it, th1, th2, cur, ok, W, nxt, active):
         w = vm.normalize(vm.sub(vtx(X.p, i, c - 1), vtx(X.p, i, c)))
         col = _CHAINS + 2 * it
         u0, u1 = (U[i, col], U[i, col + 1]) if U.shape[1] >= col + 2 else (0.0, 0.0)
-        d = perturbed(w, exp_size(th1, th2, u0), 2.0 * math.pi * u1)
+        d = perturbed(w, exp_size(th1, th2, u0), u1)
         o = offset_origin(vtx(Y.p, i, c), vtx(Y.ng, i, c), d)
         retrace_walk(W, i, o, d, c - 1, k, True)
 
