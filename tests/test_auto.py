@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import random
 
 import numpy as np
@@ -231,6 +232,40 @@ def test_a_long_budgets_pilot_does_the_capped_work(monkeypatch):
     assert r_long["budget_core_seconds"] == pytest.approx(3600.0 * 2 - 3.0, rel=1e-12)
     assert r_short["budget_core_seconds"] == pytest.approx(5.0 * 2 * 0.9, rel=1e-12)
     assert r_mid["budget_core_seconds"] == pytest.approx(60.0 * 2 - 3.0, rel=1e-12)
+
+
+def test_a_path_tracer_piece_prices_a_sample_then_fills_its_share_in_one_pass():
+    """A pt or bdpt piece runs 1 spp to price a sample and then the rest of its target in
+    one more pass (passes of 1 spp cost 2-3x their counted work at the pilot's size): it
+    ends just past its target, and its image is the mean of its samples, each pass
+    weighted by its spp."""
+    scene = kernel.load_job_scene("cornell")
+    s = kernel.RenderSettings(integrator=kernel.AUTO, width=32, height=24, seed=5,
+                              time_budget=60.0)  # fmt: skip
+    a = _analysis(scene, s)
+    names = pilot.candidates(a)[0]
+    target = pilot.piece_target(pilot.PIECES * len(names), s)
+    for name in ("pt", "bdpt"):
+        piece = pilot.PIECES * kernel.integrators.names().index(name)
+        p = kernel.run_pilot(scene, s, piece)
+        # a sample's price from 1 spp is off by the first pass's noise (on cornell at
+        # 32x24, a few samples per pixel of the second pass)
+        assert 2 <= p.passes <= 3 and target <= p.cost < 1.1 * target, (name, p.passes)
+        # the same piece by hand: 1 spp, then what the spent work says the rest costs
+        integ = kernel.integrators.get(name)
+        total, spent, done = np.zeros_like(p.image), 0.0, 0
+        for k in range(p.passes):
+            spp = 1 if k == 0 else math.ceil((target - spent) / (spent / done))
+            sp = dataclasses.replace(
+                kernel.RenderSettings(integrator=name, spp=spp, width=32, height=24,
+                                      seed=pilot._seed(s.seed, piece, k),
+                                      max_depth=s.max_depth, p_large=s.p_large),
+                options=pilot.candidate_options(name, a, s.options))  # fmt: skip
+            img, _, chain, _ = pilot._one_pass(kernel.context(scene, sp), scene, sp, integ)
+            total += img * spp
+            spent += pilot.cost(chain, name)
+            done += spp
+        assert np.array_equal(p.image, total / done) and spent == pytest.approx(p.cost)
 
 
 def test_an_open_ended_renders_bootstrap_is_its_share_of_the_budget():

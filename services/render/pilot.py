@@ -150,13 +150,14 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
     target = piece_target(PIECES * len(names), s)
     setup: dict[str, float] = {}
     chain: dict[str, float] = {}
-    passes = 0
+    passes = spp_done = 0
     b_rel_var = 0.0
     while passes < MAX_PASSES and (
         passes == 0 or cost(setup, name, bootstrap=True) + cost(chain, name) < target
     ):
+        spp = _pass_spp(integ, target - cost(chain, name), cost(chain, name), spp_done)
         sp = RenderSettings(
-            integrator=name, spp=1, seed=_seed(s.seed, piece, passes), max_depth=s.max_depth,
+            integrator=name, spp=spp, seed=_seed(s.seed, piece, passes), max_depth=s.max_depth,
             width=pw, height=ph, p_large=s.p_large,
             options=candidate_options(name, a, s.options), **_pass_work(integ))  # fmt: skip
         try:
@@ -164,19 +165,33 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
         except NoLightError:
             return PilotPart(piece, np.zeros((ph, pw, 3)), 0.0, 0.0, 0.0, 0.0, 0, {},
                              seconds=time.perf_counter() - t0)  # fmt: skip
-        img += im
+        img += im * spp  # an image of spp samples per pixel weighs spp
         b_rel_var += bv
         for acc, new in ((setup, su), (chain, ch)):
             for k, v in new.items():
                 acc[k] = acc.get(k, 0.0) + v
         passes += 1
+        spp_done += spp
     work = chain.get("mutations", 0.0) or chain.get("samples", 0.0)
     fixed = cost(setup, name, bootstrap=True) / max(setup.get("bootstrap", 0.0), 1.0)
     counts = {**{f"setup_{k}": v for k, v in setup.items()}, **chain}
     c_setup, c_chain = cost(setup, name, bootstrap=True), cost(chain, name)
-    return PilotPart(piece, img / passes, c_setup + c_chain, c_chain, work,
+    return PilotPart(piece, img / spp_done, c_setup + c_chain, c_chain, work,
                      fixed, passes, counts, b_rel_var / passes,
                      time.perf_counter() - t0)  # fmt: skip
+
+
+def _pass_spp(integ: integrators.Integrator, left: float, spent: float, spp_done: int
+              ) -> int:  # fmt: skip
+    """Samples per pixel of a piece's next pass. A Metropolis pass is a fixed mini-render
+    (its own bootstrap and chains: MLT_PASS), so 1. A pt or bdpt piece runs one pass of
+    1 spp to price a sample, then the rest of its share in one more: passes of 1 spp
+    each cost 2-3x their counted work in per-pass overhead at the pilot's 48x30 pixels,
+    and pt stopped at MAX_PASSES with a third of its share. Counted work only, so the
+    piece stays a pure function of its arguments."""
+    if integ.traits.metropolis or spp_done == 0 or spent <= 0.0:
+        return 1
+    return max(1, math.ceil(left / (spent / spp_done)))
 
 
 def _pass_work(integ: integrators.Integrator) -> dict[str, Any]:

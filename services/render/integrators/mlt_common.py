@@ -221,6 +221,7 @@ def run_bootstrap(ctx: SceneContext, s: Any, start: int, stop: int) -> Any:
 
 
 DIRECT_RAYS = 1 << 20
+DIRECT_BATCH = 1 << 18  # camera rays per Embree batch
 
 
 def direct_emission(ctx: SceneContext, seed: int) -> tuple[float, float]:
@@ -240,27 +241,41 @@ def direct_emission(ctx: SceneContext, seed: int) -> tuple[float, float]:
     total = sq = 0.0
     n_pix = cam.n_pixels
     side = int(np.clip(np.sqrt(DIRECT_RAYS / n_pix), 2, 8))
-    held: dict[int, np.ndarray] = {}  # chunk -> luminances of cell 2m, until cell 2m+1
-    for j in range(side * side):
-        cell = np.array([j % side, j // side], dtype=np.float64)
-        for p0 in range(0, n_pix, 1 << 18):
-            pixel = np.arange(p0, min(p0 + (1 << 18), n_pix))
-            jitter = uniforms(stream_keys(seed, DOMAIN_DIRECT, pixel), j, 2)
-            o, d = cam.generate_rays(pixel, (cell + jitter) / side)
-            hit = ctx.accel.intersect(o, d)
-            L = np.zeros((pixel.size, 3))
-            em = hit.valid & (hit.light >= 0)
-            L[em] = ctx.lights.le_area(hit.light[em].astype(np.int64), hit.ng[em], -d[em])
-            L[~hit.valid] = ctx.lights.le_env(d[~hit.valid])[0]
-            y = _finite_positive(L @ LUMINANCE)
-            total += float(y.sum())
-            if j % 2 == 0:
-                held[p0] = y
-            else:
-                sq += float(np.sum((held.pop(p0) - y) ** 2))
     n_cells = side * side
+    # One Embree batch holds a chunk of pixels times a group of cells, an even number so
+    # that the pairs (2m, 2m+1) stay together: at a pilot's 48x30, 64 batches of one
+    # cell's 1,440 rays made this 40 % of the whole pilot's time.
+    chunk = min(n_pix, DIRECT_BATCH)
+    group = min(n_cells, max(2, DIRECT_BATCH // chunk // 2 * 2))
+    for p0 in range(0, n_pix, chunk):
+        pixel = np.arange(p0, min(p0 + chunk, n_pix))
+        keys = stream_keys(seed, DOMAIN_DIRECT, pixel)
+        for j0 in range(0, n_cells, group):
+            j1 = min(j0 + group, n_cells)
+            j = np.arange(j0, j1)
+            cell = np.stack([j % side, j // side], axis=1).astype(np.float64)  # (g, 2)
+            # cell j's jitter is numbers 2j, 2j + 1 of the pixel's stream
+            jitter = uniforms(keys, 0, 2 * n_cells, 2 * j0, 2 * (j1 - j0))
+            u = (cell[None, :, :] + jitter.reshape(pixel.size, j1 - j0, 2)) / side
+            y = _direct_luminance(ctx, np.repeat(pixel, j1 - j0), u.reshape(-1, 2))
+            y = y.reshape(pixel.size, j1 - j0)
+            total += float(y.sum())
+            pairs = (j1 - j0) // 2 * 2
+            sq += float(np.sum((y[:, 0:pairs:2] - y[:, 1:pairs:2]) ** 2))
     n = n_pix * n_cells
     return total / n, sq * (n_cells / (2 * (n_cells // 2))) / (n * n)
+
+
+def _direct_luminance(ctx: SceneContext, pixel: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(n,) luminance of the emitter (area or environment) that the camera ray through
+    ``pixel`` at jitter u (n, 2) sees first; 0 if none."""
+    o, d = ctx.camera.generate_rays(pixel, u)
+    hit = ctx.accel.intersect(o, d)
+    L = np.zeros((pixel.size, 3))
+    em = hit.valid & (hit.light >= 0)
+    L[em] = ctx.lights.le_area(hit.light[em].astype(np.int64), hit.ng[em], -d[em])
+    L[~hit.valid] = ctx.lights.le_env(d[~hit.valid])[0]
+    return _finite_positive(L @ LUMINANCE)
 
 
 def _finite_positive(x: np.ndarray) -> np.ndarray:
