@@ -1,4 +1,4 @@
-"""sin and cos for lanes, as polynomials: the same bits on every machine, and inline.
+"""sin, cos and acos for lanes, as polynomials: the same bits on every machine, and inline.
 
 The warps call ``math.sin``/``math.cos`` once per sampled direction. numba lowers those
 to calls into the C library, which cost twice: libm's ``sincos`` was 14% of the path
