@@ -155,7 +155,7 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
     while passes < MAX_PASSES and (
         passes == 0 or cost(setup, name, bootstrap=True) + cost(chain, name) < target
     ):
-        spp = _pass_spp(integ, target - cost(chain, name), cost(chain, name), spp_done)
+        spp = _pass_spp(integ, target, cost(chain, name), spp_done)
         sp = RenderSettings(
             integrator=name, spp=spp, seed=_seed(s.seed, piece, passes), max_depth=s.max_depth,
             width=pw, height=ph, p_large=s.p_large,
@@ -181,17 +181,18 @@ def run_piece(context: Context, scene: CompiledScene, s: RenderSettings, piece: 
                      time.perf_counter() - t0)  # fmt: skip
 
 
-def _pass_spp(integ: integrators.Integrator, left: float, spent: float, spp_done: int
+def _pass_spp(integ: integrators.Integrator, target: float, spent: float, spp_done: int
               ) -> int:  # fmt: skip
-    """Samples per pixel of a piece's next pass. A Metropolis pass is a fixed mini-render
-    (its own bootstrap and chains: MLT_PASS), so 1. A pt or bdpt piece runs one pass of
-    1 spp to price a sample, then the rest of its share in one more: passes of 1 spp
-    each cost 2-3x their counted work in per-pass overhead at the pilot's 48x30 pixels,
-    and pt stopped at MAX_PASSES with a third of its share. Counted work only, so the
-    piece stays a pure function of its arguments."""
+    """Samples per pixel of a piece's next pass, ``spent`` of its ``target`` counted work
+    having gone to ``spp_done``. A Metropolis pass is a fixed mini-render (its own
+    bootstrap and chains: MLT_PASS), so 1. A pt or bdpt piece runs one pass of 1 spp to
+    price a sample, then the rest of its share in one more: passes of 1 spp each cost
+    2-3x their counted work in per-pass overhead at the pilot's 48x30 pixels, and pt
+    stopped at MAX_PASSES with a third of its share. Counted work only, so the piece
+    stays a pure function of its arguments."""
     if integ.traits.metropolis or spp_done == 0 or spent <= 0.0:
         return 1
-    return max(1, math.ceil(left / (spent / spp_done)))
+    return max(1, math.ceil((target - spent) / (spent / spp_done)))
 
 
 def _pass_work(integ: integrators.Integrator) -> dict[str, Any]:
